@@ -1,0 +1,151 @@
+"""The discrete adjoint of the closed loop as a custom ``torch.autograd.Function``.
+
+Public entry: :func:`adjoint_loss`. ``forward`` rolls the loop out without an autograd
+graph and saves the trajectory (memory O(B·N·n)); ``backward`` runs the paper's
+recursion (§III-B) from the terminal step (λ_N = 0) down to step 0::
+
+    λ_u,k  = ∂ℓ_k/∂u_k + (∂f/∂u)ᵀ λ_x,k+1 + (∂o/∂u)ᵀ λ_x̂,k+1                  (λ_u)
+    λ_x̂,k  = ∂ℓ_k/∂x̂_k + (∂o/∂x̂)ᵀ λ_x̂,k+1 + (∂h/∂x̂)ᵀ λ_u,k                 (λ_x̂)
+    λ_x,k  = ∂ℓ_k/∂x_k + (∂f/∂x)ᵀ λ_x,k+1 + (∂g/∂x)ᵀ(∂o/∂y)ᵀ λ_x̂,k           (λ_x)
+    ∇_θj  = Σ_{k∈j} (∂h/∂θ)ᵀ λ_u,k,     ∇_ψj = Σ_{k∈j} (∂o/∂ψ)ᵀ λ_x̂,k+1
+
+(the measurement is explicit here, ``y_{k+1} = g(x_{k+1}, n_{k+1})``; the paper folds it
+into ``o``). Every product is a module's hand-written ``vjp`` or, for a user module
+without one, ``torch.func.vjp`` of its ``step``. Gains are accumulated per step and
+summed per zero-order-hold interval once at the end, so time-varying gains cost the
+same sweep as fixed ones. With a :class:`~metatune_torch.gain_sources.PolicyGains`
+source, ``∂L/∂Θ_j`` is pulled back through the policy on the stored (detached) features
+in one batched call: ``∇_ξ = Σ_j (∂Θ_j/∂ξ)ᵀ ∂L/∂Θ_j`` — one rollout per training step.
+
+Crashed tasks (see ``CrashCriteria``) get zero gradient rather than NaN, so one diverged
+task never poisons an optimizer step; the caller sees them in ``Rollout.crashed``.
+"""
+from __future__ import annotations
+
+from typing import Optional, Union
+
+import torch
+from torch.autograd.function import once_differentiable
+
+from . import layout as L
+from .closed_loop import ClosedLoop, CrashCriteria, Rollout
+from .gain_sources import PolicyGains, schedule_index
+from .rollout import simulate
+
+
+def module_vjp(module, n_inputs: int):
+    """The module's hand-written ``vjp`` or a ``torch.func.vjp`` fallback of ``step``."""
+    fn = getattr(module, "vjp", None)
+    if fn is not None:
+        return fn
+
+    def fallback(*args):
+        inputs, g = args[:n_inputs], args[n_inputs]
+        _, pull = torch.func.vjp(module.step, *inputs)
+        return pull(g)
+
+    return fallback
+
+
+class _AdjointRollout(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, loop, source, crash, x0, xh0, ref, dist, noise, task_features, gains, *params):
+        ro = simulate(loop, source if gains is None else gains, x0, xh0, ref, dist, noise, task_features, crash)
+        feats = ro.features if ro.features is not None else ro.x.new_zeros(0)
+        ctx.loop, ctx.source = loop, source
+        ctx.n_params = len(params)
+        ctx.save_for_backward(ro.x, ro.xh, ro.u, ro.y, ro.gains, ref, dist, noise, feats, ro.crashed)
+        outs = (ro.loss, ro.x, ro.xh, ro.u, ro.y, ro.ell, ro.gains, feats, ro.crashed, ro.crash_step)
+        ctx.mark_non_differentiable(*outs[1:])
+        return outs
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g_loss, *_unused):
+        x, xh, u, y, gains, ref, dist, noise, feats, crashed = ctx.saved_tensors
+        loop, source = ctx.loop, ctx.source
+        need = ctx.needs_input_grad  # (loop, source, crash, x0, xh0, ref, dist, noise, task_features, gains, *params)
+        B, N = u.shape[:2]
+        J = gains.shape[1]
+        jidx = source.index(N, u.device) if source is not None else schedule_index(N, J, u.device)
+
+        # diverged tasks: zero weight, and finite stand-in trajectories so no NaN/inf enters
+        w = torch.where(crashed, torch.zeros_like(g_loss), g_loss) / N
+        if bool(crashed.any()):
+            keep = lambda t: torch.where(crashed.view(B, *[1] * (t.dim() - 1)), t[:, :1].expand_as(t), t)  # noqa: E731
+            x, xh, u, y = keep(x), keep(xh), keep(u), keep(y)
+            gains = torch.where(crashed[:, None, None], gains[:, :1].expand_as(gains), gains)
+
+        f_vjp = module_vjp(loop.dynamics, 3)
+        g_vjp = module_vjp(loop.measurement, 2)
+        o_vjp = module_vjp(loop.observer, 4)
+        h_vjp = module_vjp(loop.controller, 3)
+        l_vjp = module_vjp(loop.loss, 5)
+
+        want_gains = need[9] or any(need[10:])
+        g_theta = x.new_zeros(B, N, L.GAIN_DIM) if want_gains else None
+        g_ref = torch.zeros_like(ref) if need[5] else None
+        g_dist = torch.zeros_like(dist) if need[6] else None
+        g_noise = torch.zeros_like(noise) if need[7] else None
+
+        lam_x = x.new_zeros(B, L.X_DIM)
+        lam_xh = x.new_zeros(B, L.XH_DIM)
+        jl = jidx.tolist()
+        for k in range(N - 1, -1, -1):
+            th = gains[:, jl[k]]
+            x_k, xh_k, u_k, r_k, d_k = x[:, k], xh[:, k], u[:, k], ref[:, k], dist[:, k]
+            gxh_o, gu_o, gy_o, gpsi = o_vjp(xh_k, u_k, y[:, k + 1], th[:, L.G_PSI], lam_xh)
+            gx_m, gn = g_vjp(x[:, k + 1], noise[:, k + 1], gy_o)
+            gx_f, gu_f, gd_f = f_vjp(x_k, u_k, d_k, lam_x + gx_m)
+            gx_l, gxh_l, gu_l, gr_l, gd_l = l_vjp(x_k, xh_k, u_k, r_k, d_k, w)
+            lam_u = gu_l + gu_f + gu_o
+            gxh_h, gr_h, gth = h_vjp(xh_k, r_k, th[:, L.G_THETA], lam_u)
+            lam_xh = gxh_l + gxh_o + gxh_h
+            lam_x = gx_l + gx_f
+            if g_theta is not None:
+                g_theta[:, k, L.G_THETA] = gth
+                g_theta[:, k, L.G_PSI] = gpsi
+            if g_ref is not None:
+                g_ref[:, k] = gr_l + gr_h
+            if g_dist is not None:
+                g_dist[:, k] = gd_f + gd_l
+            if g_noise is not None:
+                g_noise[:, k + 1] = gn
+
+        g_gains = None
+        if g_theta is not None:
+            g_gains = x.new_zeros(B, J, L.GAIN_DIM).index_add_(1, jidx, g_theta)
+        g_params = (None,) * ctx.n_params
+        if source is not None and any(need[10:]):
+            params = source.params()
+            with torch.enable_grad():
+                out = source.policy(feats.reshape(B * J, -1))
+                grads = torch.autograd.grad(out, params, g_gains.reshape(B * J, -1), allow_unused=True)
+            g_params = tuple(torch.zeros_like(p) if g is None else g for p, g in zip(params, grads))
+        g_x0 = lam_x if need[3] else None
+        g_xh0 = lam_xh if need[4] else None
+        return (None, None, None, g_x0, g_xh0, g_ref, g_dist, g_noise, None,
+                g_gains if need[9] else None, *g_params)
+
+
+def adjoint_loss(loop: ClosedLoop, gains: Union[torch.Tensor, PolicyGains], x0, xh0, ref, dist, noise,
+                 task_features: Optional[torch.Tensor] = None, crash: CrashCriteria = CrashCriteria()):
+    """Per-task loss ``L_b = (1/N) Σ_k ℓ_k`` (shape (B,)) with adjoint gradients.
+
+    ``gains``: a schedule ``(B, J, 18)`` (J = 1 for fixed gains) or a ``PolicyGains``.
+    Gradients flow to the schedule (or the policy's parameters) and, when they require
+    grad, to ``x0 (B,18)``, ``xh0 (B,24)``, ``ref (B,N,25)``, ``dist (B,N,6)`` and
+    ``noise (B,N+1,9)`` (system identification with the same sweep). ``task_features``
+    (B,N,C) only feeds the policy and is not differentiated.
+
+    Returns ``(loss, rollout)``; the rollout's tensors carry no gradient.
+    """
+    if isinstance(gains, PolicyGains):
+        source, schedule, params = gains, None, gains.params()
+    else:
+        source, schedule, params = None, gains, ()
+    loss, X, XH, U, Y, ell, G, feats, crashed, first = _AdjointRollout.apply(
+        loop, source, crash, x0, xh0, ref, dist, noise, task_features, schedule, *params)
+    ro = Rollout(x=X, xh=XH, u=U, y=Y, ell=ell, loss=loss.detach(), gains=G,
+                 features=feats if source is not None else None, crashed=crashed, crash_step=first)
+    return loss, ro

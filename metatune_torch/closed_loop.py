@@ -1,0 +1,130 @@
+"""The closed loop of problem (P): plant, measurement, observer, controller and loss.
+
+One control step ``k`` (control period ``dt``), in this order::
+
+    u_k     = h(x̂_k, r_k; θ_j)                  controller on the estimate
+    ℓ_k     = ℓ(x_k, x̂_k, u_k, r_k, d_k)
+    x_{k+1} = f(x_k, u_k, d_k)
+    y_{k+1} = g(x_{k+1}, n_{k+1})
+    x̂_{k+1} = o(x̂_k, u_k, y_{k+1}; ψ_j)
+
+with ``j = j(k) = ⌊k J / N⌋`` the gain interval (zero-order hold of ``Θ_j = [θ_j, ψ_j]``).
+The per-task loss is ``L_b = (1/N) Σ_k ℓ_k``. :func:`closed_loop_step` is the single
+place where this step is written; the no-grad rollout here, the adjoint Function's
+forward and the plain-autograd reference all call it.
+
+Module roles (the interface a user module implements; ``vjp`` is optional, without it
+the adjoint falls back to ``torch.func.vjp`` of ``step``)::
+
+    dynamics.step(x, u, d) -> x⁺             dynamics.vjp(x, u, d, g) -> (gx, gu, gd)
+    measurement.step(x, n) -> y               measurement.vjp(x, n, g) -> (gx, gn)
+    observer.step(xh, u, y, psi) -> xh⁺       observer.vjp(xh, u, y, psi, g) -> (gxh, gu, gy, gpsi)
+    controller.step(xh, r, theta) -> u        controller.vjp(xh, r, theta, g) -> (gxh, gr, gtheta)
+    loss.step(x, xh, u, r, d) -> ℓ (B,)       loss.vjp(x, xh, u, r, d, g) -> (gx, gxh, gu, gr, gd)
+
+All functions are batched over the first dimension and must be written with torch ops
+that ``torch.func`` can transform if they have no ``vjp``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Optional
+
+import torch
+
+from . import layout as L
+from .controller import GeometricController
+from .dynamics import QuadrotorDynamics
+from .loss import LossWeights, TrackingLoss
+from .measurement import NoisyMeasurement
+from .observer import ESOShape, ExtendedStateObserver
+from .vehicles import SIH_QUADX, VehicleParams
+
+
+@dataclass
+class ClosedLoop:
+    """The five modules of the loop and the control period ``dt`` (s)."""
+
+    dynamics: Any
+    measurement: Any
+    observer: Any
+    controller: Any
+    loss: Any
+    dt: float
+
+    @classmethod
+    def default(cls, vehicle: VehicleParams = SIH_QUADX, dt: float = 0.005,
+                weights: LossWeights = LossWeights(), eso: ESOShape = ESOShape()) -> "ClosedLoop":
+        """The built-in quadrotor loop (all modules with hand-written VJPs)."""
+        return cls(QuadrotorDynamics(vehicle, dt), NoisyMeasurement(), ExtendedStateObserver(vehicle, dt, eso),
+                   GeometricController(vehicle), TrackingLoss(vehicle, weights), dt)
+
+
+def closed_loop_step(loop: ClosedLoop, x, xh, r, d, n_next, gains):
+    """One step of the loop; returns ``(u, ell, x_next, y_next, xh_next)``."""
+    u = loop.controller.step(xh, r, gains[:, L.G_THETA])
+    ell = loop.loss.step(x, xh, u, r, d)
+    x_next = loop.dynamics.step(x, u, d)
+    y_next = loop.measurement.step(x_next, n_next)
+    xh_next = loop.observer.step(xh, u, y_next, gains[:, L.G_PSI])
+    return u, ell, x_next, y_next, xh_next
+
+
+def interval_index(n_steps: int, n_intervals: int, device=None) -> torch.Tensor:
+    """``j(k) = ⌊k J / N⌋`` for ``k = 0..N-1`` (long tensor of shape (N,))."""
+    return torch.arange(n_steps, device=device) * n_intervals // n_steps
+
+
+@dataclass
+class Rollout:
+    """A closed-loop rollout (no autograd graph). Shapes: B tasks, N steps, J intervals.
+
+    x (B,N+1,18), xh (B,N+1,24), u (B,N,4), y (B,N+1,15) (``y[:,0]`` measures x_0),
+    ell (B,N), loss (B,) = mean over steps of ell, gains (B,J,18) the schedule applied,
+    features (B,J,F) or None (policy inputs), crashed (B,) bool, crash_step (B,) long
+    (first step flagged, N if none).
+    """
+
+    x: torch.Tensor
+    xh: torch.Tensor
+    u: torch.Tensor
+    y: torch.Tensor
+    ell: torch.Tensor
+    loss: torch.Tensor
+    gains: torch.Tensor
+    features: Optional[torch.Tensor]
+    crashed: torch.Tensor
+    crash_step: torch.Tensor
+
+    def position_rmse(self, ref: torch.Tensor) -> torch.Tensor:
+        """Per-task position RMSE (m) over the N control steps; NaN for crashed tasks."""
+        e = self.x[:, :-1, L.X_P] - ref[..., L.R_P]
+        rmse = e.pow(2).sum(-1).mean(-1).sqrt()
+        return torch.where(self.crashed, torch.full_like(rmse, float("nan")), rmse)
+
+
+@dataclass(frozen=True)
+class CrashCriteria:
+    """When a rollout counts as diverged: non-finite state, tilt beyond ``max_tilt_deg``
+    (angle between body z and world z), or position error beyond ``max_pos_error`` m."""
+
+    max_tilt_deg: float = 90.0
+    max_pos_error: float = 10.0
+
+    def flags(self, x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+        """Per step flags ``(B, N+1)`` for states ``x`` (B,N+1,18) against ``ref`` (B,N,25)."""
+        import math
+        cos_tilt = x[..., 14]  # R[2,2] = e3 · R e3
+        pos_ref = torch.cat((ref[..., L.R_P], ref[:, -1:, L.R_P]), dim=1)
+        err = (x[..., L.X_P] - pos_ref).norm(dim=-1)
+        bad = ~torch.isfinite(x).all(-1)
+        bad |= cos_tilt < math.cos(math.radians(self.max_tilt_deg))
+        bad |= err > self.max_pos_error
+        return bad
+
+    def summarise(self, x, ref):
+        flags = self.flags(x, ref)
+        crashed = flags.any(-1)
+        n1 = flags.shape[1]
+        first = torch.where(flags, torch.arange(n1, device=x.device), torch.full_like(flags, n1, dtype=torch.long))
+        return crashed, first.min(-1).values.clamp(max=n1 - 1)

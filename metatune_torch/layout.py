@@ -1,0 +1,65 @@
+"""Flat layouts of every vector that crosses a module boundary.
+
+Inside the model every quantity is a flat tensor of shape ``(B, n)`` (batch first);
+these slices name the parts. Frames and units (DESIGN.md §3): world frame NED
+(z down, gravity ``+g e3``), body frame FRD, SI units. Rotation matrices are stored
+row-major, ``R.reshape(B, 9)``; ``R`` maps body to world coordinates.
+
+Plant state ``x`` (18)
+    p   [0:3]   position, world NED, m
+    v   [3:6]   velocity, world NED, m/s
+    R   [6:15]  attitude, body FRD -> world NED, row-major
+    W   [15:18] body rate Omega, body FRD, rad/s
+
+Observer state ``xh`` (24)
+    p, v, d_f (world, N), R, W, d_tau (body, N·m)   in that order
+
+Control ``u`` (4)
+    f [0] total thrust along -b3, N;  tau [1:4] body torque, FRD, N·m
+
+Measurement ``y`` (15)
+    p [0:3], R [3:12], W [12:15]   (same frames as the state)
+
+Sensor noise ``n`` (9)
+    n_p [0:3] m (added to p), n_R [3:6] rad (rotation vector, ``R_m = R exp(n_R^)``),
+    n_W [6:9] rad/s (added to W)
+
+Disturbance ``d`` (6)
+    d_f [0:3] force, world NED, N;  d_tau [3:6] torque, body FRD, N·m
+
+Reference ``r`` (25), from differential flatness of the desired trajectory
+    p_d [0:3], v_d [3:6], a_d [6:9] (world), yaw [9] rad,
+    W_d [10:13] rad/s and dW_d [13:16] rad/s² (desired body rate and its derivative,
+    in the reference body frame), R_ref [16:25] (the reference attitude, row-major)
+
+Gains ``Theta`` (18): controller theta (12) then observer psi (6), see ``gains.py``.
+"""
+from __future__ import annotations
+
+X_DIM, XH_DIM, U_DIM, Y_DIM, NOISE_DIM, DIST_DIM, REF_DIM, GAIN_DIM = 18, 24, 4, 15, 9, 6, 25, 18
+
+# plant state
+X_P, X_V, X_R, X_W = slice(0, 3), slice(3, 6), slice(6, 15), slice(15, 18)
+# observer state
+XH_P, XH_V, XH_DF, XH_R, XH_W, XH_DT = (
+    slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 18), slice(18, 21), slice(21, 24))
+# control
+U_F, U_TAU = slice(0, 1), slice(1, 4)
+# measurement
+Y_P, Y_R, Y_W = slice(0, 3), slice(3, 12), slice(12, 15)
+# noise
+N_P, N_R, N_W = slice(0, 3), slice(3, 6), slice(6, 9)
+# disturbance
+D_F, D_TAU = slice(0, 3), slice(3, 6)
+# reference
+R_P, R_V, R_A, R_YAW, R_W, R_DW, R_RREF = (
+    slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 10), slice(10, 13), slice(13, 16), slice(16, 25))
+# gains
+G_KP, G_KV, G_KR, G_KW, G_ESO_T, G_ESO_R = (
+    slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), slice(15, 18))
+G_THETA, G_PSI = slice(0, 12), slice(12, 18)
+
+
+def mat(flat):
+    """``(B, 9)`` row-major -> ``(B, 3, 3)`` view."""
+    return flat.reshape(*flat.shape[:-1], 3, 3)

@@ -1,0 +1,57 @@
+"""From a sampled flat-output trajectory to the controller's reference tensor.
+
+Differential flatness (Mellinger & Kumar 2011) in NED: the specific thrust vector is
+``t = g e3 − a`` (so ``f R e3 / m = t`` without disturbance), the reference attitude is
+``R_ref = attitude_from_thrust_yaw(t, ψ)``, and with ``ṫ = −jerk``, ``ẗ = −snap`` the body
+rate and its derivative follow from ``Ω^ = R_refᵀ Ṙ_ref`` and
+``Ω̇^ = Ṙ_refᵀ Ṙ_ref + R_refᵀ R̈_ref``. ``Ṙ`` and ``R̈`` are exact time derivatives of the
+construction, taken by forward-mode differentiation along the reference's local
+second-order expansion in time (so no formula for them is written twice).
+The result is exogenous to the closed loop: nothing differentiates through this map.
+"""
+from __future__ import annotations
+
+import torch
+from torch.func import jvp
+
+from . import layout as L
+from .frames import attitude_from_thrust_yaw
+from .so3 import vee
+from .trajectories.base import TrajectorySamples
+
+
+def flat_reference(traj: TrajectorySamples, gravity: float = 9.81) -> torch.Tensor:
+    """Reference tensor ``(B, N, 25)`` in the layout of ``layout.py`` (R_* slices)."""
+    traj.validate()
+    acc = traj.acc
+    ge3 = acc.new_tensor((0.0, 0.0, gravity))
+    t0, t1, t2 = ge3 - acc, -traj.jerk, -traj.snap
+    y0, y1, y2 = traj.yaw, traj.yaw_rate, traj.yaw_acc
+    if bool((t0.norm(dim=-1) < 1e-3 * gravity).any()):
+        raise ValueError("reference.acc: the trajectory asks for (near) free fall, |g e3 − a| ≈ 0; "
+                         "its attitude is undefined")
+
+    def R_of(s):
+        return attitude_from_thrust_yaw(t0 + t1 * s[..., None] + 0.5 * t2 * (s * s)[..., None],
+                                        y0 + y1 * s + 0.5 * y2 * s * s)
+
+    s0 = torch.zeros_like(y0)
+    one = torch.ones_like(y0)
+    R, Rd = jvp(R_of, (s0,), (one,))
+    _, Rdd = jvp(lambda s: jvp(R_of, (s,), (one,))[1], (s0,), (one,))
+    Rt = R.transpose(-1, -2)
+    W = vee(Rt @ Rd)
+    dW = vee(Rd.transpose(-1, -2) @ Rd + Rt @ Rdd)
+    B, N = y0.shape
+    return torch.cat((traj.pos, traj.vel, acc, y0[..., None], W, dW, R.reshape(B, N, 9)), dim=-1)
+
+
+def initial_states(ref: torch.Tensor) -> tuple:
+    """Plant and observer states ``(B,18), (B,24)`` at rest on the reference's first sample:
+    position, velocity, attitude and body rate of the reference; the observer starts at
+    the true state with zero disturbance estimate."""
+    r0 = ref[:, 0]
+    x0 = torch.cat((r0[:, L.R_P], r0[:, L.R_V], r0[:, L.R_RREF], r0[:, L.R_W]), dim=-1)
+    z = torch.zeros_like(r0[:, :3])
+    xh0 = torch.cat((r0[:, L.R_P], r0[:, L.R_V], z, r0[:, L.R_RREF], r0[:, L.R_W], z), dim=-1)
+    return x0, xh0

@@ -1,0 +1,79 @@
+"""Closed-loop simulation of B tasks × N steps, shared by every gradient path.
+
+:func:`simulate` runs under whatever grad mode the caller has: :func:`rollout` (no
+graph, for evaluation and the adjoint's forward) and :func:`autograd_loss` (plain
+autograd through the same steps, the reference the adjoint is tested against).
+"""
+from __future__ import annotations
+
+from typing import Optional, Union
+
+import torch
+
+from . import layout as L
+from .closed_loop import ClosedLoop, CrashCriteria, Rollout, closed_loop_step
+from .gain_sources import PolicyGains, schedule_index, validate_schedule
+
+
+def validate_inputs(x0, xh0, ref, dist, noise, task_features=None):
+    """Shapes and finiteness of a batch of tasks; raises ValueError naming the field."""
+    if ref.dim() != 3 or ref.shape[-1] != L.REF_DIM:
+        raise ValueError(f"ref must have shape (B, N, {L.REF_DIM}), got {tuple(ref.shape)}")
+    B, N = ref.shape[:2]
+    expect = {"x0": (x0, (B, L.X_DIM)), "xh0": (xh0, (B, L.XH_DIM)), "dist": (dist, (B, N, L.DIST_DIM)),
+              "noise": (noise, (B, N + 1, L.NOISE_DIM))}
+    for name, (t, shape) in expect.items():
+        if tuple(t.shape) != shape:
+            raise ValueError(f"{name} must have shape {shape}, got {tuple(t.shape)}")
+    if task_features is not None and (task_features.dim() != 3 or task_features.shape[:2] != (B, N)):
+        raise ValueError(f"task_features must have shape (B, N, C) = ({B}, {N}, C), got {tuple(task_features.shape)}")
+    for name, t in (("x0", x0), ("xh0", xh0), ("ref", ref), ("dist", dist), ("noise", noise)):
+        if t.dtype != ref.dtype or t.device != ref.device:
+            raise ValueError(f"{name} has dtype/device {t.dtype}/{t.device}, expected {ref.dtype}/{ref.device} like ref")
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name} contains NaN or inf")
+    return B, N
+
+
+def simulate(loop: ClosedLoop, gains: Union[torch.Tensor, PolicyGains], x0, xh0, ref, dist, noise,
+             task_features: Optional[torch.Tensor] = None, crash: CrashCriteria = CrashCriteria()) -> Rollout:
+    """Roll the loop out; gradients flow where the caller's grad mode lets them."""
+    B, N = validate_inputs(x0, xh0, ref, dist, noise, task_features)
+    policy = gains if isinstance(gains, PolicyGains) else None
+    if policy is None:
+        validate_schedule(gains, B, N)
+        jidx = schedule_index(N, gains.shape[1]).tolist()
+    else:
+        jidx = policy.index(N).tolist()
+    x, xh = x0, xh0
+    y = loop.measurement.step(x0, noise[:, 0])
+    xs, xhs, ys, us, ells, thetas, feats = [x0], [xh0], [y], [], [], [], []
+    for k in range(N):
+        if policy is None:
+            theta = gains[:, jidx[k]]
+        elif k % policy.period_steps == 0:
+            tk = None if task_features is None else task_features[:, k]
+            f = policy.features(k * loop.dt, y.detach(), xh.detach(), ref[:, k], tk).detach()
+            theta = policy.policy(f)
+            feats.append(f)
+            thetas.append(theta)
+        u, ell, x, y, xh = closed_loop_step(loop, x, xh, ref[:, k], dist[:, k], noise[:, k + 1], theta)
+        xs.append(x), xhs.append(xh), ys.append(y), us.append(u), ells.append(ell)
+    X = torch.stack(xs, 1)
+    ell = torch.stack(ells, 1)
+    crashed, first = crash.summarise(X.detach(), ref)
+    return Rollout(x=X, xh=torch.stack(xhs, 1), u=torch.stack(us, 1), y=torch.stack(ys, 1), ell=ell,
+                   loss=ell.mean(1), gains=gains if policy is None else torch.stack(thetas, 1),
+                   features=None if policy is None else torch.stack(feats, 1), crashed=crashed, crash_step=first)
+
+
+@torch.no_grad()
+def rollout(loop, gains, x0, xh0, ref, dist, noise, task_features=None, crash=CrashCriteria()) -> Rollout:
+    """No-grad closed-loop rollout (evaluation, logging)."""
+    return simulate(loop, gains, x0, xh0, ref, dist, noise, task_features, crash)
+
+
+def autograd_loss(loop, gains, x0, xh0, ref, dist, noise, task_features=None) -> torch.Tensor:
+    """Per-task loss (B,) with a full autograd graph through every step (the reference
+    the adjoint is checked against; memory and time grow with the graph)."""
+    return simulate(loop, gains, x0, xh0, ref, dist, noise, task_features).loss
