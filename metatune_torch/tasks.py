@@ -1,0 +1,206 @@
+"""Tasks and the task distribution: reference trajectory × wind × sensor noise.
+
+A :class:`TaskBatch` holds everything the closed loop needs for B tasks of N steps
+(reference tensor, disturbance, noise sequence, initial states) plus what the policy
+reads (``task_features``) and what a report needs (kind, speed, wind, seed). A
+:class:`TaskDistribution` is plain data (from config) and samples batches from a seed.
+
+``task_features`` (B, N, 15) is, at each step, the local degree-4 Taylor expansion of the
+reference position in physical time, ``[p, v, a/2, j/6, s/24]`` (world NED, SI): for a
+minimum-snap reference these are the active segment's polynomial coefficients
+re-expanded about ``t_k``; for the closed curves, their local polynomial.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Optional, Sequence
+
+import torch
+
+from .disturbances import WindProfile, sample_disturbance
+from .reference import flat_reference, initial_states
+from .trajectories import TRAJECTORY_KINDS, TrajectorySamples, sample_min_snap, sample_trajectory
+
+KINDS = tuple(TRAJECTORY_KINDS) + ("min_snap",)
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Standard deviations of the additive sensor noise (white, per axis)."""
+
+    pos: float = 0.005    # m
+    att: float = 0.002    # rad (rotation vector)
+    rate: float = 0.01    # rad/s
+
+    def __post_init__(self):
+        for name in ("pos", "att", "rate"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"noise.{name} must be a finite number >= 0, got {v!r}")
+
+    def sample(self, B, N, generator, dtype, device):
+        std = torch.tensor((self.pos,) * 3 + (self.att,) * 3 + (self.rate,) * 3, dtype=torch.float64)
+        if float(std.max()) == 0:
+            return torch.zeros(B, N + 1, 9, dtype=dtype, device=device)
+        n = torch.randn(B, N + 1, 9, generator=generator, dtype=torch.float64) * std
+        return n.to(dtype=dtype, device=device)
+
+
+@dataclass
+class TaskBatch:
+    """B tasks of N control steps (see ``layout.py`` for every tensor's layout)."""
+
+    ref: torch.Tensor            # (B, N, 25)
+    dist: torch.Tensor           # (B, N, 6)
+    noise: torch.Tensor          # (B, N+1, 9)
+    x0: torch.Tensor             # (B, 18)
+    xh0: torch.Tensor            # (B, 24)
+    task_features: torch.Tensor  # (B, N, 15)
+    kinds: tuple                 # trajectory kind per task
+    speeds: torch.Tensor         # (B,) m/s
+    wind: tuple                  # WindProfile per task
+    seed: int
+    dt: float
+
+    @property
+    def batch(self) -> int:
+        return self.ref.shape[0]
+
+    @property
+    def n_steps(self) -> int:
+        return self.ref.shape[1]
+
+    def inputs(self) -> tuple:
+        """``(x0, xh0, ref, dist, noise)`` in the order the rollout functions take them."""
+        return self.x0, self.xh0, self.ref, self.dist, self.noise
+
+    def to(self, dtype=None, device=None) -> "TaskBatch":
+        mv = lambda t: t.to(dtype=dtype if t.is_floating_point() else None, device=device)  # noqa: E731
+        return replace(self, ref=mv(self.ref), dist=mv(self.dist), noise=mv(self.noise), x0=mv(self.x0),
+                       xh0=mv(self.xh0), task_features=mv(self.task_features), speeds=mv(self.speeds))
+
+    def split(self, index) -> "TaskBatch":
+        """The sub-batch of tasks ``index`` (a slice or a sequence of task numbers)."""
+        idx = list(range(self.batch))[index] if isinstance(index, slice) else [int(i) for i in index]
+        t = torch.as_tensor(idx, dtype=torch.long, device=self.ref.device)
+        return replace(self, ref=self.ref[t], dist=self.dist[t], noise=self.noise[t], x0=self.x0[t],
+                       xh0=self.xh0[t], task_features=self.task_features[t], kinds=tuple(self.kinds[i] for i in idx),
+                       speeds=self.speeds[t.cpu()], wind=tuple(self.wind[i] for i in idx))
+
+
+def taylor_features(traj: TrajectorySamples) -> torch.Tensor:
+    """``[p, v, a/2, j/6, s/24]`` (B, N, 15), see the module docstring."""
+    return torch.cat((traj.pos, traj.vel, traj.acc / 2, traj.jerk / 6, traj.snap / 24), dim=-1)
+
+
+def _cat_samples(parts: Sequence[TrajectorySamples]) -> TrajectorySamples:
+    names = ("pos", "vel", "acc", "jerk", "snap", "yaw", "yaw_rate", "yaw_acc")
+    cat = {n: torch.cat([getattr(p, n) for p in parts], 0) for n in names}
+    return TrajectorySamples(**cat, coeffs=torch.zeros(*cat["yaw"].shape, 0, dtype=cat["yaw"].dtype))
+
+
+def make_tasks(kinds: Sequence[str], speeds, winds: Sequence[WindProfile], n_steps: int, dt: float = 0.005,
+               noise: SensorNoise = SensorNoise(), seed: int = 0, dtype=torch.float64, device=None,
+               min_snap_waypoints: int = 5, size: float = 2.0, altitude: float = 2.0) -> TaskBatch:
+    """Build the tasks ``kinds[i]`` at ``speeds[i]`` (m/s) in wind ``winds[i]``, deterministically from ``seed``."""
+    B = len(kinds)
+    speeds = torch.as_tensor(speeds, dtype=torch.float64).reshape(-1)
+    if speeds.numel() == 1:
+        speeds = speeds.expand(B).clone()
+    if speeds.numel() != B or len(winds) != B:
+        raise ValueError(f"tasks: kinds ({B}), speeds ({speeds.numel()}) and winds ({len(winds)}) must have one entry per task")
+    for k in kinds:
+        if k not in KINDS:
+            raise ValueError(f"task.kind must be one of {list(KINDS)}, got {k!r}")
+    if not bool(torch.isfinite(speeds).all()) or bool((speeds < 0).any()):
+        raise ValueError(f"task.speed must be finite and >= 0 m/s, got {speeds.tolist()}")
+    gen = torch.Generator().manual_seed(int(seed))
+    parts, order = [], []
+    for kind in dict.fromkeys(kinds):
+        idx = [i for i, k in enumerate(kinds) if k == kind]
+        order += idx
+        if kind == "min_snap":
+            parts.append(_random_min_snap(speeds[idx], n_steps, dt, gen, min_snap_waypoints, size, altitude))
+        else:
+            parts.append(sample_trajectory(kind, speeds[idx], dt, n_steps, size=size, altitude=altitude))
+    inv = torch.argsort(torch.as_tensor(order))
+    traj = _cat_samples(parts)
+    traj = TrajectorySamples(*(getattr(traj, n)[inv] for n in ("pos", "vel", "acc", "jerk", "snap", "yaw",
+                                                                 "yaw_rate", "yaw_acc", "coeffs")))
+    ref = flat_reference(traj)
+    x0, xh0 = initial_states(ref)
+    dist = sample_disturbance(list(winds), n_steps, dt, generator=gen, dtype=torch.float64)
+    n = noise.sample(B, n_steps, gen, torch.float64, None)
+    mv = lambda t: t.to(dtype=dtype, device=device)  # noqa: E731
+    return TaskBatch(ref=mv(ref), dist=mv(dist), noise=mv(n), x0=mv(x0), xh0=mv(xh0),
+                     task_features=mv(taylor_features(traj)), kinds=tuple(kinds), speeds=speeds.to(device=device),
+                     wind=tuple(winds), seed=int(seed), dt=dt)
+
+
+def _random_min_snap(speeds, n_steps, dt, gen, M, size, altitude) -> TrajectorySamples:
+    """Random waypoints in a box (±2·size m horizontally, altitude ± size/2), segment times
+    from distance / speed so the mean speed is about the requested one."""
+    B = speeds.numel()
+    horiz = (torch.rand(B, M, 2, generator=gen, dtype=torch.float64) * 2 - 1) * 2 * size
+    z = -(altitude + (torch.rand(B, M, 1, generator=gen, dtype=torch.float64) - 0.5) * size)
+    wp = torch.cat((horiz, z), -1)
+    dist = (wp[:, 1:] - wp[:, :-1]).norm(dim=-1).clamp_min(0.5)
+    # min-snap starts and stops at rest: 1.5× the distance/speed time keeps peaks moderate
+    durations = 1.5 * dist / speeds.clamp_min(0.5)[:, None]
+    return sample_min_snap(wp, durations, dt, n_steps)
+
+
+@dataclass(frozen=True)
+class TaskDistribution:
+    """p(T): kinds drawn uniformly, speed uniform in ``speed`` (m/s), wind with a constant
+    force uniform in ``[0, force]`` N (random horizontal direction), constant body torque
+    uniform in ``[0, torque]`` N·m, and ``gusts`` 1−cos gusts of up to ``gust_force`` N /
+    ``gust_torque`` N·m. ``duration`` s of flight at control period ``dt`` s."""
+
+    kinds: tuple = ("circle_2d", "circle_3d", "figure8", "double_eight", "min_snap")
+    speed: tuple = (2.0, 4.0)
+    force: float = 2.0
+    torque: float = 0.05
+    gusts: int = 1
+    gust_force: float = 1.0
+    gust_torque: float = 0.02
+    duration: float = 5.0
+    dt: float = 0.005
+    noise: SensorNoise = field(default_factory=SensorNoise)
+
+    def __post_init__(self):
+        object.__setattr__(self, "kinds", tuple(self.kinds))
+        if not self.kinds:
+            raise ValueError("task.kinds must name at least one kind")
+        for k in self.kinds:
+            if k not in KINDS:
+                raise ValueError(f"task.kinds: each must be one of {list(KINDS)}, got {k!r}")
+        lo, hi = (float(v) for v in self.speed)
+        if not (0 <= lo <= hi and math.isfinite(hi)):
+            raise ValueError(f"task.speed must be [lo, hi] with 0 <= lo <= hi m/s, got {self.speed}")
+        for name in ("force", "torque", "gust_force", "gust_torque"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"task.{name} must be finite and >= 0, got {v}")
+        if not (self.duration > 0 and self.dt > 0 and self.duration >= self.dt):
+            raise ValueError(f"task.duration ({self.duration} s) and task.dt ({self.dt} s) must be > 0, duration >= dt")
+        if isinstance(self.noise, dict):
+            object.__setattr__(self, "noise", SensorNoise(**self.noise))
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.duration / self.dt))
+
+    def sample(self, batch: int, seed: int, dtype=torch.float64, device=None) -> TaskBatch:
+        if batch < 1:
+            raise ValueError(f"batch must be >= 1, got {batch}")
+        g = torch.Generator().manual_seed(int(seed))
+        kinds = [self.kinds[int(i)] for i in torch.randint(len(self.kinds), (batch,), generator=g)]
+        lo, hi = self.speed
+        speeds = lo + (hi - lo) * torch.rand(batch, generator=g, dtype=torch.float64)
+        u = torch.rand(batch, 2, generator=g, dtype=torch.float64)
+        winds = [WindProfile(force=float(self.force * a), torque=float(self.torque * b), gust_count=self.gusts,
+                             gust_force=self.gust_force, gust_torque=self.gust_torque) for a, b in u.tolist()]
+        return make_tasks(kinds, speeds, winds, self.n_steps, self.dt, self.noise, seed=seed * 7919 + 1,
+                          dtype=dtype, device=device)

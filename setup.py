@@ -1,0 +1,27 @@
+"""metatune_torch: joint tuning of a quadrotor's geometric controller and ESO by a
+hand-written discrete adjoint through the differentiable closed loop.
+
+torch is deliberately *not* pinned here: the Makefile installs the CPU build
+(torch==2.13.0) first, and a GPU user installs the torch build for their CUDA first
+(see README, "Running on a GPU"); any torch >= 2.3 then satisfies this requirement, so
+pip never pulls a multi-GB CUDA build by accident.
+"""
+from setuptools import find_packages, setup
+
+setup(
+    name="metatune_torch",
+    version="0.1.0",
+    description="Adjoint-based meta-tuning of SE(3) controller and ESO gains for quadrotors",
+    packages=find_packages(include=["metatune_torch", "metatune_torch.*", "px4_bridge", "px4_bridge.*"]),
+    python_requires=">=3.10",
+    install_requires=[
+        "torch>=2.3",
+        "numpy>=1.24",
+        "hydra-core>=1.3",
+        "tensorboard>=2.14",
+        "pymavlink>=2.4",
+        "matplotlib>=3.7",
+        "tqdm>=4.60",
+    ],
+    extras_require={"dev": ["pytest>=7"]},
+)
