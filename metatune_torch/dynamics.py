@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 
 from . import layout as L
-from .so3 import exp_so3
+from .so3 import exp_so3, exp_so3_and_vjp
 from .vehicles import VehicleParams
 
 
@@ -41,3 +41,38 @@ class QuadrotorDynamics:
         W_n = W + dt * (tau + d[:, L.D_TAU] - torch.cross(W, J * W, dim=-1)) / J
         R_n = R @ exp_so3(dt * W_n)
         return torch.cat((p_n, v_n, R_n.reshape(-1, 9), W_n), dim=-1)
+
+    def vjp(self, x: torch.Tensor, u: torch.Tensor, d: torch.Tensor, g_out: torch.Tensor):
+        """Transposed Jacobian of :meth:`step`: ``(gx, gu, gd)`` given ``g_out = dL/dx⁺``.
+
+        Shapes ``(B,18), (B,4), (B,6), (B,18) -> (B,18), (B,4), (B,6)``; every gradient uses
+        the layout (and hence the frames) of the quantity it is taken with respect to, in
+        units of ``L`` per unit of that quantity. ``dL/dR`` is the gradient w.r.t. the 9 raw
+        matrix entries (ambient, not a tangent vector), matching autograd through ``step``.
+        Analytic: the forward intermediates are recomputed, not taken from a tape.
+        """
+        dt, m = self.dt, self.m
+        J = x.new_tensor(self.J)
+        R, W = L.mat(x[:, L.X_R]), x[:, L.X_W]
+        f = u[:, L.U_F]
+        JW = J * W
+        W_n = W + dt * (u[:, L.U_TAU] + d[:, L.D_TAU] - torch.cross(W, JW, dim=-1)) / J
+
+        gp, gv, gRn, gWn = g_out[:, L.X_P], g_out[:, L.X_V], L.mat(g_out[:, L.X_R]), g_out[:, L.X_W]
+        # p⁺ = p + dt v⁺, so v⁺ collects its own cotangent plus dt times p⁺'s
+        gv_n = gv + dt * gp
+        # R⁺ = R E(phi), phi = dt Ω⁺: dL/dR = G Eᵀ and dL/dE = Rᵀ G (G = dL/dR⁺)
+        E, g_phi = exp_so3_and_vjp(dt * W_n, R.transpose(-1, -2) @ gRn)
+        gR = gRn @ E.transpose(-1, -2)
+        gW_n = gWn + dt * g_phi
+        # v⁺ reads R only through its third column R e3 (thrust axis); gR is a fresh tensor
+        gR[:, :, 2] -= (dt / m) * f * gv_n
+        # τ and d_τ enter Ω⁺ identically, as dt J⁻¹ (·)
+        h = (dt / J) * gW_n
+        # d(Ω × JΩ) = −(JΩ)^ dΩ + Ω^ J dΩ, whose transpose maps h to JΩ × h − J (Ω × h)
+        gW = gW_n - torch.cross(JW, h, dim=-1) + J * torch.cross(W, h, dim=-1)
+        gf = -(dt / m) * (gv_n * R[:, :, 2]).sum(-1, keepdim=True)
+        gx = torch.cat((gp, gv_n, gR.reshape(-1, 9), gW), dim=-1)
+        gu = torch.cat((gf, h), dim=-1)
+        gd = torch.cat(((dt / m) * gv_n, h), dim=-1)
+        return gx, gu, gd

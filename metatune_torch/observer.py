@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import torch
 
 from . import layout as L
-from .so3 import attitude_error, exp_so3
+from .so3 import attitude_error, attitude_error_vjp, exp_so3, exp_so3_vjp
 from .vehicles import VehicleParams
 
 
@@ -57,32 +57,130 @@ def fal(e: torch.Tensor, alpha: float, delta: float) -> torch.Tensor:
 
 
 class ExtendedStateObserver:
-    """Observer role: ``step(xh, u, y, psi) -> xh⁺``, ``(B,24),(B,4),(B,15),(B,6) -> (B,24)``."""
+    """Observer role: ``step(xh, u, y, psi) -> xh⁺``, ``(B,24),(B,4),(B,15),(B,6) -> (B,24)``,
+    and its transposed Jacobian ``vjp``."""
 
     def __init__(self, vehicle: VehicleParams, dt: float, shape: ESOShape = ESOShape()):
         if not dt > 0:
             raise ValueError(f"dt must be > 0 s, got {dt}")
         self.vehicle, self.dt, self.shape = vehicle, float(dt), shape
         self.m, self.g, self.J = vehicle.mass, vehicle.gravity, vehicle.inertia
+        self._cache = {}
 
-    def step(self, xh, u, y, psi):
+    def _consts(self, like):
+        """``J``, ``g e3``, per-channel fal widths ``δ`` and ``d̂`` scales ``(m, m, m, J)``.
+
+        Cached per dtype/device: ``step`` and ``vjp`` run thousands of times per sweep, and
+        a fresh ``new_tensor`` is a host-to-device copy on an accelerator. Under
+        ``torch.compile`` they are built in place (dynamo folds them into graph constants).
+        """
+        if torch.compiler.is_compiling():
+            return self._build_consts(like)
+        key = (like.dtype, like.device)
+        c = self._cache.get(key)
+        if c is None:
+            # built outside inference mode: a cached inference tensor would break later autograd
+            with torch.inference_mode(False):
+                c = self._cache[key] = self._build_consts(like)
+        return c
+
+    def _build_consts(self, like):
+        s, J = self.shape, tuple(self.J)
+        return (like.new_tensor(J), like.new_tensor((0.0, 0.0, self.g)),
+                like.new_tensor((s.delta_p,) * 3 + (s.delta_R,) * 3),
+                like.new_tensor((self.m,) * 3 + J))
+
+    def _forward(self, xh, u, y, psi, with_output=True):
+        """``step``'s map, returning ``xh⁺`` (``None`` unless ``with_output``) and the
+        intermediates ``vjp`` reuses.
+
+        ``e = (e_p, e_R)`` (B,6) stacks both prediction errors (m, rad) so that one ``fal``
+        evaluation serves both channels; ``q = (e/δ)²`` and ``s_i = (1 + q)^((α_i−1)/2)``
+        give ``fal(e, α_i) = e s_i`` here and its slope in ``vjp`` without a second power.
+        """
         dt, m, s = self.dt, self.m, self.shape
-        J = xh.new_tensor(self.J)
-        ge3 = xh.new_tensor((0.0, 0.0, self.g))
+        J, ge3, delta, _ = self._consts(xh)
         p, v, df = xh[:, L.XH_P], xh[:, L.XH_V], xh[:, L.XH_DF]
         R, W, dtau = L.mat(xh[:, L.XH_R]), xh[:, L.XH_W], xh[:, L.XH_DT]
         f, tau = u[:, L.U_F], u[:, L.U_TAU]
+        R_m = L.mat(y[:, L.Y_R])
         b1, b2, b3, b4, b5, b6 = psi.unbind(-1)
         col = lambda t: t[:, None]  # noqa: E731
 
         e_p = p + dt * v - y[:, L.Y_P]
+        dtW = dt * W
+        E1 = exp_so3(dtW)
+        R_bar = R @ E1
+        e_R = attitude_error(R_bar, R_m)
+        e = torch.cat((e_p, e_R), dim=-1)
+        q = (e / delta) ** 2
+        s1 = (1 + q) ** (0.5 * (s.alpha1 - 1))
+        s2 = (1 + q) ** (0.5 * (s.alpha2 - 1))
+        phi = dt * (W - col(b4) * e_R)
+        E2 = exp_so3(phi)
+        saved = (R, W, f, R_m, dtW, E1, R_bar, e, q, s1, s2, phi, E2)
+        if not with_output:
+            return None, saved
+        fal1, fal2 = e * s1, e * s2
         p_n = p + dt * (v - col(b1) * e_p)
-        v_n = v + dt * (ge3 - f * R[:, :, 2] / m + df / m - col(b2) * fal(e_p, s.alpha1, s.delta_p))
-        df_n = df - dt * m * col(b3) * fal(e_p, s.alpha2, s.delta_p)
+        v_n = v + dt * (ge3 - f * R[:, :, 2] / m + df / m - col(b2) * fal1[:, :3])
+        df_n = df - dt * m * col(b3) * fal2[:, :3]
+        R_n = R @ E2
+        W_n = W + dt * ((tau + dtau - torch.cross(W, J * W, dim=-1)) / J - col(b5) * fal1[:, 3:])
+        dtau_n = dtau - dt * col(b6) * J * fal2[:, 3:]
+        out = torch.cat((p_n, v_n, df_n, R_n.reshape(-1, 9), W_n, dtau_n), dim=-1)
+        return out, saved
 
-        R_bar = R @ exp_so3(dt * W)
-        e_R = attitude_error(R_bar, L.mat(y[:, L.Y_R]))
-        R_n = R @ exp_so3(dt * (W - col(b4) * e_R))
-        W_n = W + dt * ((tau + dtau - torch.cross(W, J * W, dim=-1)) / J - col(b5) * fal(e_R, s.alpha1, s.delta_R))
-        dtau_n = dtau - dt * col(b6) * J * fal(e_R, s.alpha2, s.delta_R)
-        return torch.cat((p_n, v_n, df_n, R_n.reshape(-1, 9), W_n, dtau_n), dim=-1)
+    def step(self, xh, u, y, psi):
+        return self._forward(xh, u, y, psi)[0]
+
+    def vjp(self, xh, u, y, psi, g_out):
+        """Transposed Jacobian of :meth:`step`: ``(g_xh, g_u, g_y, g_psi)`` given ``g_out = dL/dx̂⁺``.
+
+        Shapes ``(B,24), (B,4), (B,15), (B,6), (B,24) -> (B,24), (B,4), (B,15), (B,6)``. Each
+        gradient uses the layout, frames and units of the quantity it is taken with respect
+        to (``L`` per unit of it); ``dL/dR̂`` and ``dL/dR_m`` are w.r.t. the 9 raw matrix
+        entries (ambient, not tangent vectors), matching autograd through ``step``. The
+        measured body rate ``y[12:15]`` does not enter the map, so its gradient is zero.
+        Analytic: the forward intermediates are recomputed, not taken from a tape.
+        """
+        dt, m, s = self.dt, self.m, self.shape
+        J, _, _, scale = self._consts(xh)
+        B = xh.shape[0]
+        _, (R, W, f, R_m, dtW, E1, R_bar, e, q, s1, s2, phi, E2) = self._forward(xh, u, y, psi, with_output=False)
+        gp, gv, gdf = g_out[:, L.XH_P], g_out[:, L.XH_V], g_out[:, L.XH_DF]
+        gRn, gWn, gdt = L.mat(g_out[:, L.XH_R]), g_out[:, L.XH_W], g_out[:, L.XH_DT]
+        Rt = R.transpose(-1, -2)
+
+        # R̂⁺ = R̂ exp(phi): phi's cotangent is needed before e_R's, which feeds the R̄ branch
+        g_phi = exp_so3_vjp(phi, Rt @ gRn)
+        # Both channels share one pattern: e enters output row k (k = 0: p̂⁺ / phi, 1: v̂⁺ / Ω̂⁺,
+        # 2: d̂⁺) as −dt β_k c_k F_k(e) with F = (identity, fal α1, fal α2) and c = (1, 1, m or J);
+        # G, cF and D below hold, per row, that output's cotangent, c_k F_k(e) and c_k F_k'(e)
+        G = torch.stack((torch.cat((gp, g_phi), -1), torch.cat((gv, gWn), -1),
+                         torch.cat((gdf, gdt), -1)), dim=1)
+        cF = torch.stack((e, e * s1, scale * (e * s2)), dim=1)
+        # d/de [e (1+q)^((α−1)/2)] = (1+q)^((α−1)/2) (1 + α q) / (1 + q), finite for all e
+        rq = 1 / (1 + q)
+        D = torch.stack((torch.ones_like(e), s1 * (1 + s.alpha1 * q) * rq,
+                         scale * (s2 * (1 + s.alpha2 * q) * rq)), dim=1)
+        beta = psi.reshape(B, 2, 3).transpose(1, 2).repeat_interleave(3, dim=-1)
+        g_e = -dt * (beta * D * G).sum(1)
+        g_psi = -dt * (cF * G).reshape(B, 3, 2, 3).sum(-1).transpose(1, 2).reshape(B, 6)
+
+        g_ep, g_eR = g_e[:, :3], g_e[:, 3:]
+        g_Rbar, g_Rm = attitude_error_vjp(R_bar, R_m, g_eR)
+        g_dtW = exp_so3_vjp(dtW, Rt @ g_Rbar)
+        # R̂ reaches the output through R̂⁺ = R̂ E2, R̄ = R̂ E1 and the thrust axis R̂ e3 in v̂⁺
+        gR = torch.baddbmm(gRn @ E2.transpose(-1, -2), g_Rbar, E1.transpose(-1, -2))
+        gR[:, :, 2] -= (dt / m) * f * gv
+        h = (dt / J) * gWn
+        # d(Ω × JΩ) = −(JΩ)^ dΩ + Ω^ J dΩ, whose transpose maps h to JΩ × h − J (Ω × h)
+        cr = torch.linalg.cross(torch.stack((J * W, W), dim=1), h[:, None, :].expand(-1, 2, -1))
+        gW = gWn + dt * (g_phi + g_dtW) - cr[:, 0] + J * cr[:, 1]
+        g_xh = torch.cat((gp + g_ep, gv + dt * (gp + g_ep), gdf + (dt / m) * gv,
+                          gR.reshape(B, 9), gW, gdt + h), dim=-1)
+        g_f = -(dt / m) * (gv * R[:, :, 2]).sum(-1, keepdim=True)
+        g_u = torch.cat((g_f, h), dim=-1)
+        g_y = torch.cat((-g_ep, g_Rm.reshape(B, 9), torch.zeros_like(gW)), dim=-1)
+        return g_xh, g_u, g_y, g_psi
