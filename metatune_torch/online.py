@@ -1,0 +1,75 @@
+"""The tuned ESO + geometric controller as it runs on a vehicle or companion computer.
+
+:class:`OnlineController` consumes one measurement per control tick and returns the
+thrust/torque command, holding the observer state between calls; the gains come from an
+artefact (a fixed schedule indexed by time, or the policy re-evaluated every
+``period_steps`` ticks on live features, as in training). It is batched (B vehicles)
+and non-differentiable, and calls the same observer and controller modules as the
+training loop, so what is evaluated is what was trained.
+
+Tick ``k`` with measurement ``y_k``: ``x̂_k = o(x̂_{k−1}, u_{k−1}, y_k; ψ)`` (skipped at the
+first tick, where ``x̂_0`` comes from ``y_0``), then ``u_k = h(x̂_k, r_k; θ)``.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+
+from . import layout as L
+from .artefact import Artefact
+from .controller import GeometricController
+from .gain_sources import schedule_index
+from .observer import ExtendedStateObserver
+
+
+class OnlineController:
+    """Companion-side loop for B vehicles; ``n_steps`` sets the span of a gain schedule."""
+
+    def __init__(self, artefact: Artefact, batch: int = 1, n_steps: Optional[int] = None,
+                 dtype=torch.float64, device=None):
+        self.art, self.B = artefact, batch
+        self.dtype, self.device = dtype, device
+        self.observer = ExtendedStateObserver(artefact.vehicle, artefact.dt, artefact.eso)
+        self.controller = GeometricController(artefact.vehicle)
+        if artefact.policy is not None:
+            self.policy = artefact.policy.to(dtype=dtype, device=device)
+        else:
+            self.policy = None
+            self.schedule = artefact.gains.to(dtype=dtype, device=device)
+            J = self.schedule.shape[0]
+            if J > 1 and n_steps is None:
+                raise ValueError("n_steps is needed to apply a time-varying gain schedule")
+            self.jidx = schedule_index(n_steps, J).tolist() if J > 1 else None
+        self.reset()
+
+    def reset(self, xh0: Optional[torch.Tensor] = None):
+        self.k, self.xh, self.u, self.gains = 0, xh0, None, None
+
+    def initial_estimate(self, y: torch.Tensor, v0: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """x̂_0 from the first measurement: measured pose and rate, velocity ``v0`` (or 0), no disturbance."""
+        z = y.new_zeros(y.shape[0], 3)
+        return torch.cat((y[:, L.Y_P], z if v0 is None else v0, z, y[:, L.Y_R], y[:, L.Y_W], z), dim=-1)
+
+    @torch.no_grad()
+    def step(self, y: torch.Tensor, r: torch.Tensor, task_k: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """One tick: measurement ``y`` (B,15), reference sample ``r`` (B,25), task features
+        ``task_k`` (B,15) -> command ``u = (f N, τ N·m)`` (B,4)."""
+        if self.xh is None:
+            self.xh = self.initial_estimate(y, r[:, L.R_V])
+        elif self.u is not None:
+            self.xh = self.observer.step(self.xh, self.u, y, self.gains[:, L.G_PSI])
+        self.gains = self._gains(y, r, task_k)
+        self.u = self.controller.step(self.xh, r, self.gains[:, L.G_THETA])
+        self.k += 1
+        return self.u
+
+    def _gains(self, y, r, task_k):
+        k = self.k
+        if self.policy is not None:
+            if k % self.art.period_steps == 0 or self.gains is None:
+                f = self.art.features(k * self.art.dt, y, self.xh, r, task_k).to(self.dtype)
+                return self.policy(f)
+            return self.gains
+        j = 0 if self.jidx is None else self.jidx[min(k, len(self.jidx) - 1)]
+        return self.schedule[j].expand(self.B, -1)
