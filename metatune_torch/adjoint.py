@@ -29,30 +29,17 @@ from torch.autograd.function import once_differentiable
 
 from . import layout as L
 from .closed_loop import ClosedLoop, CrashCriteria, Rollout
+from .engines import make_engine
 from .gain_sources import PolicyGains, schedule_index
 from .rollout import simulate
 
 
-def module_vjp(module, n_inputs: int):
-    """The module's hand-written ``vjp`` or a ``torch.func.vjp`` fallback of ``step``."""
-    fn = getattr(module, "vjp", None)
-    if fn is not None:
-        return fn
-
-    def fallback(*args):
-        inputs, g = args[:n_inputs], args[n_inputs]
-        _, pull = torch.func.vjp(module.step, *inputs)
-        return pull(g)
-
-    return fallback
-
-
 class _AdjointRollout(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, loop, source, crash, x0, xh0, ref, dist, noise, task_features, gains, *params):
-        ro = simulate(loop, source if gains is None else gains, x0, xh0, ref, dist, noise, task_features, crash)
+    def forward(ctx, loop, source, crash, path, x0, xh0, ref, dist, noise, task_features, gains, *params):
+        ro = simulate(loop, source if gains is None else gains, x0, xh0, ref, dist, noise, task_features, crash, path)
         feats = ro.features if ro.features is not None else ro.x.new_zeros(0)
-        ctx.loop, ctx.source = loop, source
+        ctx.loop, ctx.source, ctx.path = loop, source, path
         ctx.n_params = len(params)
         ctx.save_for_backward(ro.x, ro.xh, ro.u, ro.y, ro.gains, ref, dist, noise, feats, ro.crashed)
         outs = (ro.loss, ro.x, ro.xh, ro.u, ro.y, ro.ell, ro.gains, feats, ro.crashed, ro.crash_step)
@@ -64,7 +51,9 @@ class _AdjointRollout(torch.autograd.Function):
     def backward(ctx, g_loss, *_unused):
         x, xh, u, y, gains, ref, dist, noise, feats, crashed = ctx.saved_tensors
         loop, source = ctx.loop, ctx.source
-        need = ctx.needs_input_grad  # (loop, source, crash, x0, xh0, ref, dist, noise, task_features, gains, *params)
+        # (loop, source, crash, path, x0, xh0, ref, dist, noise, task_features, gains, *params), minus the path
+        need = ctx.needs_input_grad[:3] + ctx.needs_input_grad[4:]
+        step_vjp = make_engine(loop, ctx.path).step_vjp
         B, N = u.shape[:2]
         J = gains.shape[1]
         jidx = source.index(N, u.device) if source is not None else schedule_index(N, J, u.device)
@@ -76,12 +65,6 @@ class _AdjointRollout(torch.autograd.Function):
             x, xh, u, y = keep(x), keep(xh), keep(u), keep(y)
             gains = torch.where(crashed[:, None, None], gains[:, :1].expand_as(gains), gains)
 
-        f_vjp = module_vjp(loop.dynamics, 3)
-        g_vjp = module_vjp(loop.measurement, 2)
-        o_vjp = module_vjp(loop.observer, 4)
-        h_vjp = module_vjp(loop.controller, 3)
-        l_vjp = module_vjp(loop.loss, 5)
-
         want_gains = need[9] or any(need[10:])
         g_theta = x.new_zeros(B, N, L.GAIN_DIM) if want_gains else None
         g_ref = torch.zeros_like(ref) if need[5] else None
@@ -92,23 +75,15 @@ class _AdjointRollout(torch.autograd.Function):
         lam_xh = x.new_zeros(B, L.XH_DIM)
         jl = jidx.tolist()
         for k in range(N - 1, -1, -1):
-            th = gains[:, jl[k]]
-            x_k, xh_k, u_k, r_k, d_k = x[:, k], xh[:, k], u[:, k], ref[:, k], dist[:, k]
-            gxh_o, gu_o, gy_o, gpsi = o_vjp(xh_k, u_k, y[:, k + 1], th[:, L.G_PSI], lam_xh)
-            gx_m, gn = g_vjp(x[:, k + 1], noise[:, k + 1], gy_o)
-            gx_f, gu_f, gd_f = f_vjp(x_k, u_k, d_k, lam_x + gx_m)
-            gx_l, gxh_l, gu_l, gr_l, gd_l = l_vjp(x_k, xh_k, u_k, r_k, d_k, w)
-            lam_u = gu_l + gu_f + gu_o
-            gxh_h, gr_h, gth = h_vjp(xh_k, r_k, th[:, L.G_THETA], lam_u)
-            lam_xh = gxh_l + gxh_o + gxh_h
-            lam_x = gx_l + gx_f
+            lam_x, lam_xh, gth, gr, gd, gn = step_vjp(
+                x[:, k], xh[:, k], u[:, k], y[:, k + 1], x[:, k + 1], ref[:, k], dist[:, k], noise[:, k + 1],
+                gains[:, jl[k]], w, lam_x, lam_xh)
             if g_theta is not None:
-                g_theta[:, k, L.G_THETA] = gth
-                g_theta[:, k, L.G_PSI] = gpsi
+                g_theta[:, k] = gth
             if g_ref is not None:
-                g_ref[:, k] = gr_l + gr_h
+                g_ref[:, k] = gr
             if g_dist is not None:
-                g_dist[:, k] = gd_f + gd_l
+                g_dist[:, k] = gd
             if g_noise is not None:
                 g_noise[:, k + 1] = gn
 
@@ -124,12 +99,13 @@ class _AdjointRollout(torch.autograd.Function):
             g_params = tuple(torch.zeros_like(p) if g is None else g for p, g in zip(params, grads))
         g_x0 = lam_x if need[3] else None
         g_xh0 = lam_xh if need[4] else None
-        return (None, None, None, g_x0, g_xh0, g_ref, g_dist, g_noise, None,
+        return (None, None, None, None, g_x0, g_xh0, g_ref, g_dist, g_noise, None,
                 g_gains if need[9] else None, *g_params)
 
 
 def adjoint_loss(loop: ClosedLoop, gains: Union[torch.Tensor, PolicyGains], x0, xh0, ref, dist, noise,
-                 task_features: Optional[torch.Tensor] = None, crash: CrashCriteria = CrashCriteria()):
+                 task_features: Optional[torch.Tensor] = None, crash: CrashCriteria = CrashCriteria(),
+                 path: str = "eager"):
     """Per-task loss ``L_b = (1/N) Σ_k ℓ_k`` (shape (B,)) with adjoint gradients.
 
     ``gains``: a schedule ``(B, J, 18)`` (J = 1 for fixed gains) or a ``PolicyGains``.
@@ -138,6 +114,9 @@ def adjoint_loss(loop: ClosedLoop, gains: Union[torch.Tensor, PolicyGains], x0, 
     ``noise (B,N+1,9)`` (system identification with the same sweep). ``task_features``
     (B,N,C) only feeds the policy and is not differentiated.
 
+    ``path`` picks how the steps run (``engines.PATHS``: ``eager`` is the reference,
+    ``compiled`` fuses the same step functions with torch.compile).
+
     Returns ``(loss, rollout)``; the rollout's tensors carry no gradient.
     """
     if isinstance(gains, PolicyGains):
@@ -145,7 +124,7 @@ def adjoint_loss(loop: ClosedLoop, gains: Union[torch.Tensor, PolicyGains], x0, 
     else:
         source, schedule, params = None, gains, ()
     loss, X, XH, U, Y, ell, G, feats, crashed, first = _AdjointRollout.apply(
-        loop, source, crash, x0, xh0, ref, dist, noise, task_features, schedule, *params)
+        loop, source, crash, path, x0, xh0, ref, dist, noise, task_features, schedule, *params)
     ro = Rollout(x=X, xh=XH, u=U, y=Y, ell=ell, loss=loss.detach(), gains=G,
                  features=feats if source is not None else None, crashed=crashed, crash_step=first)
     return loss, ro

@@ -70,9 +70,35 @@ def closed_loop_step(loop: ClosedLoop, x, xh, r, d, n_next, gains):
     return u, ell, x_next, y_next, xh_next
 
 
-def interval_index(n_steps: int, n_intervals: int, device=None) -> torch.Tensor:
-    """``j(k) = ⌊k J / N⌋`` for ``k = 0..N-1`` (long tensor of shape (N,))."""
-    return torch.arange(n_steps, device=device) * n_intervals // n_steps
+def module_vjp(module, n_inputs: int):
+    """The module's hand-written ``vjp`` or a ``torch.func.vjp`` fallback of its ``step``."""
+    fn = getattr(module, "vjp", None)
+    if fn is not None:
+        return fn
+
+    def fallback(*args):
+        inputs, g = args[:n_inputs], args[n_inputs]
+        _, pull = torch.func.vjp(module.step, *inputs)
+        return pull(g)
+
+    return fallback
+
+
+def closed_loop_step_vjp(loop: ClosedLoop, x, xh, u, y_next, x_next, r, d, n_next, gains, w, lam_x, lam_xh):
+    """One step of the adjoint sweep (paper eqs. λ_u, λ_x̂, λ_x) for the step at ``k``.
+
+    Inputs are the stored ``x_k, x̂_k, u_k, y_{k+1}, x_{k+1}, r_k, d_k, n_{k+1}, Θ_j``, the
+    per-task loss weight ``w`` (B,) and the adjoints ``λ_x,k+1`` (of x_{k+1} through
+    dynamics and loss at later steps) and ``λ_x̂,k+1``. Returns ``(λ_x,k, λ_x̂,k, ∂L/∂Θ_k (B,18),
+    ∂L/∂r_k, ∂L/∂d_k, ∂L/∂n_{k+1})``.
+    """
+    gxh_o, gu_o, gy_o, gpsi = module_vjp(loop.observer, 4)(xh, u, y_next, gains[:, L.G_PSI], lam_xh)
+    gx_m, gn = module_vjp(loop.measurement, 2)(x_next, n_next, gy_o)
+    gx_f, gu_f, gd_f = module_vjp(loop.dynamics, 3)(x, u, d, lam_x + gx_m)
+    gx_l, gxh_l, gu_l, gr_l, gd_l = module_vjp(loop.loss, 5)(x, xh, u, r, d, w)
+    lam_u = gu_l + gu_f + gu_o
+    gxh_h, gr_h, gth = module_vjp(loop.controller, 3)(xh, r, gains[:, L.G_THETA], lam_u)
+    return (gx_l + gx_f, gxh_l + gxh_o + gxh_h, torch.cat((gth, gpsi), dim=-1), gr_l + gr_h, gd_f + gd_l, gn)
 
 
 @dataclass

@@ -11,7 +11,8 @@ from typing import Optional, Union
 import torch
 
 from . import layout as L
-from .closed_loop import ClosedLoop, CrashCriteria, Rollout, closed_loop_step
+from .closed_loop import ClosedLoop, CrashCriteria, Rollout
+from .engines import make_engine
 from .gain_sources import PolicyGains, schedule_index, validate_schedule
 
 
@@ -36,9 +37,12 @@ def validate_inputs(x0, xh0, ref, dist, noise, task_features=None):
 
 
 def simulate(loop: ClosedLoop, gains: Union[torch.Tensor, PolicyGains], x0, xh0, ref, dist, noise,
-             task_features: Optional[torch.Tensor] = None, crash: CrashCriteria = CrashCriteria()) -> Rollout:
-    """Roll the loop out; gradients flow where the caller's grad mode lets them."""
+             task_features: Optional[torch.Tensor] = None, crash: CrashCriteria = CrashCriteria(),
+             path: str = "eager") -> Rollout:
+    """Roll the loop out; gradients flow where the caller's grad mode lets them.
+    ``path`` picks the step engine (``engines.PATHS``)."""
     B, N = validate_inputs(x0, xh0, ref, dist, noise, task_features)
+    step = make_engine(loop, path).step
     policy = gains if isinstance(gains, PolicyGains) else None
     if policy is None:
         validate_schedule(gains, B, N)
@@ -57,7 +61,7 @@ def simulate(loop: ClosedLoop, gains: Union[torch.Tensor, PolicyGains], x0, xh0,
             theta = policy.policy(f)
             feats.append(f)
             thetas.append(theta)
-        u, ell, x, y, xh = closed_loop_step(loop, x, xh, ref[:, k], dist[:, k], noise[:, k + 1], theta)
+        u, ell, x, y, xh = step(x, xh, ref[:, k], dist[:, k], noise[:, k + 1], theta)
         xs.append(x), xhs.append(xh), ys.append(y), us.append(u), ells.append(ell)
     X = torch.stack(xs, 1)
     ell = torch.stack(ells, 1)
@@ -68,9 +72,10 @@ def simulate(loop: ClosedLoop, gains: Union[torch.Tensor, PolicyGains], x0, xh0,
 
 
 @torch.no_grad()
-def rollout(loop, gains, x0, xh0, ref, dist, noise, task_features=None, crash=CrashCriteria()) -> Rollout:
+def rollout(loop, gains, x0, xh0, ref, dist, noise, task_features=None, crash=CrashCriteria(),
+            path: str = "eager") -> Rollout:
     """No-grad closed-loop rollout (evaluation, logging)."""
-    return simulate(loop, gains, x0, xh0, ref, dist, noise, task_features, crash)
+    return simulate(loop, gains, x0, xh0, ref, dist, noise, task_features, crash, path)
 
 
 def autograd_loss(loop, gains, x0, xh0, ref, dist, noise, task_features=None) -> torch.Tensor:

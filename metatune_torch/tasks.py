@@ -140,14 +140,15 @@ def make_tasks(kinds: Sequence[str], speeds, winds: Sequence[WindProfile], n_ste
 
 def _random_min_snap(speeds, n_steps, dt, gen, M, size, altitude) -> TrajectorySamples:
     """Random waypoints in a box (±2·size m horizontally, altitude ± size/2), segment times
-    from distance / speed so the mean speed is about the requested one."""
+    from distance / speed (at least 1 s), so the mean speed is at most the requested one."""
     B = speeds.numel()
     horiz = (torch.rand(B, M, 2, generator=gen, dtype=torch.float64) * 2 - 1) * 2 * size
     z = -(altitude + (torch.rand(B, M, 1, generator=gen, dtype=torch.float64) - 0.5) * size)
     wp = torch.cat((horiz, z), -1)
-    dist = (wp[:, 1:] - wp[:, :-1]).norm(dim=-1).clamp_min(0.5)
-    # min-snap starts and stops at rest: 1.5× the distance/speed time keeps peaks moderate
-    durations = 1.5 * dist / speeds.clamp_min(0.5)[:, None]
+    dist = (wp[:, 1:] - wp[:, :-1]).norm(dim=-1)
+    # min-snap starts and stops at rest: 1.5× the distance/speed time keeps peaks moderate,
+    # and at least 1 s a segment keeps two close waypoints from asking for a violent jerk
+    durations = (1.5 * dist / speeds.clamp_min(0.5)[:, None]).clamp_min(1.0)
     return sample_min_snap(wp, durations, dt, n_steps)
 
 

@@ -1,0 +1,50 @@
+"""Helpers shared by the benchmark scripts (timing, saved-tensor memory, task batches)."""
+from __future__ import annotations
+
+import logging
+import statistics
+import sys
+import time
+
+import torch
+
+
+def setup(threads: int):
+    """Logging to stdout (so the final summary line really is last) and the thread count."""
+    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)
+    torch.set_num_threads(threads)
+
+
+def timed(fn, repeats: int = 1):
+    """Median wall time (s) of ``fn()`` over ``repeats`` runs, and the last result."""
+    times, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), out
+
+
+class SavedTensorBytes:
+    """Bytes held for the backward pass: every tensor saved by autograd (or by a custom
+    Function's ``save_for_backward``) during the ``with`` block, each storage counted
+    once. It is the memory a gradient method keeps alive between forward and backward."""
+
+    def __enter__(self):
+        self.storages = {}
+
+        def pack(t):
+            s = t.untyped_storage()
+            self.storages[s.data_ptr()] = s.nbytes()
+            return t
+
+        self._ctx = torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t)
+        self._ctx.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        self._ctx.__exit__(*exc)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(self.storages.values())
