@@ -1,0 +1,4 @@
+# the MetaTune policy (policy.GainPolicy): one hidden layer of 128 ReLU units, 20 Hz
+hidden: 128
+period_steps: 10       # control steps per policy update (10 x 5 ms = 20 Hz)
+init_scale: 0.01       # output-layer weight scale at start (policy starts at the default gains)

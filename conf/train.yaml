@@ -1,0 +1,60 @@
+# python train.py [group=option ...] [key=value ...]   (see README "Training")
+defaults:
+  - vehicle: sih_quadx
+  - task: default
+  - loss: default
+  - policy: mlp
+  - optimizer: adam
+  - trainer: default
+  - logger: tensorboard
+  - _self_
+  - experiment: null
+
+mode: metatune        # metatune | adj_fixed | adj_adaptive | dt_base | dt_fixed | dt_adaptive_history | dt_adaptive_ctg
+seed: 0               # policy initialisation and training task batches
+dtype: float32        # float32 | float64
+device: cpu           # cpu | cuda | cuda:N
+dt: 0.005             # control period, s
+threads: 1            # torch CPU threads (null = torch's default); 1 is fastest for B <~ 256 on few cores
+eso:                  # fixed shape of the ESO's fal nonlinearity (observer.py)
+  alpha1: 0.75
+  alpha2: 0.5
+  delta_p: 0.05       # m
+  delta_R: 0.05       # rad
+gain_bounds: null     # null = gains.DEFAULT_BOUNDS, or {lo: [18 values], hi: [18 values]}
+
+hydra:
+  job:
+    chdir: false
+  run:
+    dir: outputs/train/${mode}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}_${mode}
+  help:
+    app_name: train.py
+    header: |
+      train.py — tune a quadrotor's SE(3) controller and ESO gains (18) by gradient descent
+      through the differentiable closed loop (adjoint gradients), or meta-train the MetaTune
+      policy that schedules them.
+    footer: |
+      Examples:
+        python train.py experiment=quick                      # short MetaTune run + artefact
+        python train.py mode=adj_fixed trainer.steps=100      # direct fixed-gain tuning
+        python train.py -m mode=adj_fixed,adj_adaptive,metatune   # a sweep (Hydra multirun)
+        python train.py trainer.resume=outputs/train/metatune/<run>   # continue a killed run
+      Outputs (run dir): checkpoint.pt, artefact.pt (for evaluate.py and px4_bridge), tb/ (TensorBoard).
+      Unknown keys and bad values fail with a message naming the field.
+    template: |
+      ${hydra.help.header}
+      == Configuration groups ==
+      Compose your configuration from those groups (group=option)
+
+      $APP_CONFIG_GROUPS
+
+      == Config ==
+      Override anything in the config (foo.bar=value)
+
+      $CONFIG
+
+      ${hydra.help.footer}

@@ -1,0 +1,1 @@
+"""Training: direct gain tuning and MetaTune policy training through the adjoint."""
