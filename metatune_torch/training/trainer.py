@@ -4,6 +4,14 @@ Modes (DESIGN.md §6): ``adj_fixed`` (one gain vector), ``adj_adaptive`` (a gain
 ``metatune`` (the policy), and the forward-sensitivity baselines ``dt_base``, ``dt_fixed``,
 ``dt_adaptive_history``, ``dt_adaptive_ctg`` (gradients from ``sensitivity.py``).
 
+Scale: under ``torch.distributed`` (``torchrun``; gloo on CPU, nccl on GPU) every rank
+draws the same batch of ``trainer.batch`` tasks and flies its own shard of it; the loss
+is normalised by the number of healthy tasks over all ranks and the gradients are
+summed with ``all_reduce``, so each rank takes the update one process would take on the
+union of the shards. (The policy is called inside the adjoint Function, not through a
+module forward, so the all-reduce is explicit rather than DDP's hooks.) Only rank 0
+validates, logs and writes checkpoints and the artefact.
+
 Reliability: a task whose rollout diverges is reported and left out of that step's loss
 (its gradient is exactly zero, never NaN); a step whose gradient is still non-finite is
 skipped and logged. Task batches are drawn from ``seed + step``, validation tasks once
@@ -19,6 +27,7 @@ from dataclasses import dataclass
 from typing import Callable, Optional
 
 import torch
+import torch.distributed as dist
 from tqdm.auto import tqdm
 
 from ..adjoint import adjoint_loss
@@ -70,6 +79,10 @@ class TrainerConfig:
             raise ValueError(f"trainer.stop_after must be null or an integer >= 1, got {self.stop_after!r}")
 
 
+def _distributed() -> bool:
+    return dist.is_available() and dist.is_initialized()
+
+
 class Trainer:
     """Runs one training job; see the module docstring."""
 
@@ -80,12 +93,17 @@ class Trainer:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {list(MODES)}, got {mode!r}")
         self.mode, self.loop, self.tasks, self.cfg = mode, loop, tasks, cfg
+        self.rank, self.world = (dist.get_rank(), dist.get_world_size()) if _distributed() else (0, 1)
+        if cfg.batch % self.world:
+            raise ValueError(f"trainer.batch ({cfg.batch}) must be a multiple of the number of processes ({self.world})")
         self.seed, self.dtype, self.device = int(seed), dtype, torch.device(device)
         self.tunable = tunable.to(dtype=dtype, device=self.device)
         self.optimizer = optimizer(self.tunable.parameters())
         self.out_dir = cfg.resume or out_dir
         os.makedirs(self.out_dir, exist_ok=True)
-        self.tb = tb or TBLogger(os.path.join(self.out_dir, "tb"), enabled=False)
+        if tb is None or self.rank != 0:
+            tb = TBLogger(os.path.join(self.out_dir, "tb"), enabled=False)
+        self.tb = tb
         self.config = config or {}
         self.gradient_fn = gradient_fn
         self.history, self.step = [], 0
@@ -99,8 +117,18 @@ class Trainer:
 
     # -- one step -------------------------------------------------------------------------
     def train_tasks(self, step: int) -> TaskBatch:
-        return self.tasks.sample(self.cfg.batch, seed=self.seed * 1_000_003 + step, dtype=self.dtype,
-                                 device=self.device)
+        """This rank's shard of the step's batch (the whole batch in one process)."""
+        tasks = self.tasks.sample(self.cfg.batch, seed=self.seed * 1_000_003 + step, dtype=self.dtype,
+                                  device=self.device)
+        if self.world == 1:
+            return tasks
+        per = self.cfg.batch // self.world
+        return tasks.split(slice(self.rank * per, (self.rank + 1) * per))
+
+    def all_sum(self, t: torch.Tensor) -> torch.Tensor:
+        if self.world > 1:
+            dist.all_reduce(t, op=dist.ReduceOp.SUM)
+        return t
 
     def gradient(self, tasks: TaskBatch):
         """Loss, per-task RMSE and crash mask; leaves the gradient in ``.grad``."""
@@ -109,7 +137,7 @@ class Trainer:
             return self.gradient_fn(self, src, tasks)
         loss, ro = adjoint_loss(self.loop, src, *tasks.inputs(), task_features=tasks.task_features, path=self.cfg.path)
         ok = ~ro.crashed
-        n_ok = int(ok.sum())
+        n_ok = float(self.all_sum(ok.sum().to(loss.dtype)))  # healthy tasks on all ranks
         if n_ok:
             obj = torch.where(ok, loss, torch.zeros_like(loss)).sum() / n_ok
             obj.backward()
@@ -124,6 +152,11 @@ class Trainer:
         n_crash = int(crashed.sum())
         if n_crash:
             log.warning("step %d: %d of %d tasks diverged and were left out of this step", step, n_crash, tasks.batch)
+        if self.world > 1:
+            for p in self.tunable.parameters():
+                if p.grad is None:
+                    p.grad = torch.zeros_like(p)
+                self.all_sum(p.grad)
         params = [p for p in self.tunable.parameters() if p.grad is not None]
         if not params:
             log.warning("step %d: no gradient (all tasks diverged); step skipped", step)
@@ -168,29 +201,31 @@ class Trainer:
     # -- the run --------------------------------------------------------------------------
     def fit(self) -> dict:
         cfg = self.cfg
-        v0 = self.validate()
-        if self.step == 0:
+        lead = self.rank == 0
+        v0 = self.validate() if lead else {"rmse": float("nan")}
+        if self.step == 0 and lead:
             self._log_val(0, v0)
-        rmse_init = self.history[0]["val_rmse"]
+        rmse_init = self.history[0]["val_rmse"] if self.history else float("nan")
         log.info("mode=%s: validation RMSE at step %d: %.4f m (initial %.4f m)", self.mode, self.step, v0["rmse"], rmse_init)
         end = cfg.steps if cfg.stop_after is None else min(cfg.steps, self.step + cfg.stop_after)
-        bar = tqdm(range(self.step, end), initial=self.step, total=cfg.steps, desc=self.mode, disable=not cfg.progress)
+        bar = tqdm(range(self.step, end), initial=self.step, total=cfg.steps, desc=self.mode,
+                   disable=not (cfg.progress and lead))
         v = v0
         for step in bar:
             m = self.train_step(step)
             self.step = step + 1
             bar.set_postfix(rmse=f"{m['rmse']:.4f}", val=f"{v['rmse']:.4f}")
-            if self.step % cfg.val_every == 0 or self.step == cfg.steps:
+            if lead and (self.step % cfg.val_every == 0 or self.step == cfg.steps):
                 v = self.validate()
                 self._log_val(self.step, v)
                 log.info("step %d: train RMSE %.4f m, validation RMSE %.4f m (%d crashed), grad %.2f s",
                          self.step, m["rmse"], v["rmse"], v["crashed"], m["grad_time"])
-            if self.step % cfg.checkpoint_every == 0 or self.step == end:
+            if lead and (self.step % cfg.checkpoint_every == 0 or self.step == end):
                 save_checkpoint(self.out_dir, self.step, self.tunable, self.optimizer, self.history, self.config)
         bar.close()
         result = {"mode": self.mode, "rmse_init": rmse_init, "rmse_val": v["rmse"], "steps": self.step,
                   "finished": self.step >= cfg.steps, "out_dir": self.out_dir}
-        if result["finished"]:
+        if result["finished"] and lead:
             result["artefact"] = self.export()
         self.tb.close()
         return result
