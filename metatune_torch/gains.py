@@ -27,11 +27,14 @@ def eso_bandwidth_gains(omega: float) -> tuple:
 
 
 # Sensible defaults for the SIH quad-X (1 kg, J = diag(0.025, 0.025, 0.03)): position loop
-# ~4 rad/s, attitude loop ~20 rad/s, ESO at 10 rad/s (translation) and 25 rad/s (rotation).
+# ~2.5 rad/s, attitude loop ~13 rad/s, both ESO channels at 10 rad/s. The rotational ESO
+# and rate damping are chosen for the real vehicle's 50 ms motor lag, which the training
+# model does not have: at 25 rad/s with k_Ω = 0.5 the ESO reads the lagging torque as a
+# disturbance and the loop oscillates on the evaluation plant and on PX4 SIH.
 DEFAULT_GAINS = (
     (6.0, 6.0, 8.0) + (4.0, 4.0, 5.0)
-    + (4.0, 4.0, 2.0) + (0.5, 0.5, 0.35)
-    + eso_bandwidth_gains(10.0) + eso_bandwidth_gains(25.0)
+    + (4.0, 4.0, 2.0) + (0.8, 0.8, 0.5)
+    + eso_bandwidth_gains(10.0) + eso_bandwidth_gains(10.0)
 )
 
 DEFAULT_BOUNDS = (
