@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 
 import torch
@@ -56,6 +57,10 @@ def eso_steady_state(duration: float = 6.0, dt: float = 0.005, settle: float = 3
     return f_err, t_err, d_hat.tolist()
 
 
+def _cell(rmse: float) -> str:
+    return "crash" if math.isnan(rmse) else f"{rmse:.4f}"
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=10.0, help="flight time per task, s (default 10)")
@@ -66,10 +71,11 @@ def main(argv=None):
     table = tracking_table(duration)
     lines = ["| reference | 2 m/s, no wind | 2 m/s, wind | 4 m/s, no wind | 4 m/s, wind |", "|---|---|---|---|---|"]
     for k in KINDS:
-        cells = [f"{table[(k, v, w)]:.4f}" for v in (2.0, 4.0) for w in (False, True)]
+        cells = [_cell(table[(k, v, w)]) for v in (2.0, 4.0) for w in (False, True)]
         lines.append(f"| {k} | " + " | ".join(cells) + " |")
-    log.info("Position RMSE (m), default gains, %.0f s flights, sensor noise on; wind = 1.5 N + 0.03 N·m "
-             "constant and two gusts of up to 1 N / 0.02 N·m\n", duration)
+    log.info("Position RMSE (m), default gains, %.0f s flights, sensor noise on, 50 ms motor lag; wind = "
+             "1.5 N + 0.03 N·m constant and two gusts of up to 1 N / 0.02 N·m; crash = diverged "
+             "(a double-eight at 4 m/s asks for 67° of tilt and 24 rad/s)\n", duration)
     log.info("\n".join(lines))
     f_err, t_err, d_hat = eso_steady_state()
     log.info("\nESO steady state in hover (1 N, 0.05 N·m constant; mean over the last 3 s): "

@@ -54,9 +54,10 @@ class ClosedLoop:
 
     @classmethod
     def default(cls, vehicle: VehicleParams = SIH_QUADX, dt: float = 0.005,
-                weights: LossWeights = LossWeights(), eso: ESOShape = ESOShape()) -> "ClosedLoop":
+                weights: LossWeights = LossWeights(), eso: ESOShape = ESOShape(),
+                motor_lag: bool = True) -> "ClosedLoop":
         """The built-in quadrotor loop (all modules with hand-written VJPs)."""
-        return cls(QuadrotorDynamics(vehicle, dt), NoisyMeasurement(), ExtendedStateObserver(vehicle, dt, eso),
+        return cls(QuadrotorDynamics(vehicle, dt, motor_lag), NoisyMeasurement(), ExtendedStateObserver(vehicle, dt, eso),
                    GeometricController(vehicle), TrackingLoss(vehicle, weights), dt)
 
 

@@ -5,11 +5,13 @@ these slices name the parts. Frames and units (DESIGN.md §3): world frame NED
 (z down, gravity ``+g e3``), body frame FRD, SI units. Rotation matrices are stored
 row-major, ``R.reshape(B, 9)``; ``R`` maps body to world coordinates.
 
-Plant state ``x`` (18)
+Plant state ``x`` (22)
     p   [0:3]   position, world NED, m
     v   [3:6]   velocity, world NED, m/s
     R   [6:15]  attitude, body FRD -> world NED, row-major
     W   [15:18] body rate Omega, body FRD, rad/s
+    U   [18:22] actuated wrench after the motor lag: thrust f (N) and torque tau (N·m);
+                the rigid body proper is the first 18 entries (``X_BODY_DIM``)
 
 Observer state ``xh`` (24)
     p, v, d_f (world, N), R, W, d_tau (body, N·m)   in that order
@@ -36,10 +38,11 @@ Gains ``Theta`` (18): controller theta (12) then observer psi (6), see ``gains.p
 """
 from __future__ import annotations
 
-X_DIM, XH_DIM, U_DIM, Y_DIM, NOISE_DIM, DIST_DIM, REF_DIM, GAIN_DIM = 18, 24, 4, 15, 9, 6, 25, 18
+X_DIM, XH_DIM, U_DIM, Y_DIM, NOISE_DIM, DIST_DIM, REF_DIM, GAIN_DIM = 22, 24, 4, 15, 9, 6, 25, 18
+X_BODY_DIM = 18
 
 # plant state
-X_P, X_V, X_R, X_W = slice(0, 3), slice(3, 6), slice(6, 15), slice(15, 18)
+X_P, X_V, X_R, X_W, X_U = slice(0, 3), slice(3, 6), slice(6, 15), slice(15, 18), slice(18, 22)
 # observer state
 XH_P, XH_V, XH_DF, XH_R, XH_W, XH_DT = (
     slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 18), slice(18, 21), slice(21, 24))

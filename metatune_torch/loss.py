@@ -112,8 +112,9 @@ class TrackingLoss:
         gx, gxh, gu = (w_x * G) * e_x, (w_xh * G) * e_xh, (self.weights.lambda_u * G) * e_u
         gRa, gRb = attitude_error_vjp(Ra, Rb, torch.stack((gx[:, 6:9], gxh[:, 9:12]), dim=1))
         # the true R appears in both errors: as the attitude of e_x and as the reference of e_xh
+        # the loss does not read the actuated wrench x[:, X_U]
         g_x = torch.cat((gx[:, :6] - gxh[:, :6], (gRa[:, 0] + gRb[:, 1]).reshape(B, 9),
-                         gx[:, 9:12] - gxh[:, 12:15]), dim=-1)
+                         gx[:, 9:12] - gxh[:, 12:15], x.new_zeros(B, x.shape[1] - L.X_BODY_DIM)), dim=-1)
         g_xh = torch.cat((gxh[:, :9], gRa[:, 1].reshape(B, 9), gxh[:, 12:18]), dim=-1)
         zero = gx.new_zeros(B, 4)  # a_d (3) + yaw (1), then dW_d (3)
         g_r = torch.cat((-gx[:, :6], zero, -gx[:, 9:12], zero[:, :3], gRb[:, 0].reshape(B, 9)), dim=-1)

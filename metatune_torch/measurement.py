@@ -12,7 +12,7 @@ from .so3 import exp_so3, exp_so3_and_vjp
 
 
 class NoisyMeasurement:
-    """Measurement role: ``step(x, n) -> y``, ``(B,18), (B,9) -> (B,15)``."""
+    """Measurement role: ``step(x, n) -> y``, ``(B,22), (B,9) -> (B,15)``."""
 
     def step(self, x: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
         R_m = L.mat(x[:, L.X_R]) @ exp_so3(n[:, L.N_R])
@@ -21,7 +21,7 @@ class NoisyMeasurement:
     def vjp(self, x: torch.Tensor, n: torch.Tensor, g_out: torch.Tensor):
         """Transposed Jacobian of :meth:`step`: ``(gx, gn)`` given ``g_out = dL/dy``.
 
-        Shapes ``(B,18), (B,9), (B,15) -> (B,18), (B,9)``, in the layouts of ``x`` and ``n``
+        Shapes ``(B,22), (B,9), (B,15) -> (B,22), (B,9)``, in the layouts of ``x`` and ``n``
         (``layout.py``); ``dL/dR`` is w.r.t. the 9 raw matrix entries, ``dL/dn_R`` w.r.t. the
         rotation vector (rad). The velocity is not measured, so its gradient is zero.
         """
@@ -30,6 +30,8 @@ class NoisyMeasurement:
         # R_m = R E with E = exp(n_R^): dL/dR = G Eᵀ, dL/dE = Rᵀ G
         E, gnR = exp_so3_and_vjp(n_R, R.transpose(-1, -2) @ gRm)
         gR = gRm @ E.transpose(-1, -2)
-        gx = torch.cat((gp, torch.zeros_like(gp), gR.reshape(-1, 9), gW), dim=-1)
+        # velocity and the actuated wrench are not measured
+        gx = torch.cat((gp, torch.zeros_like(gp), gR.reshape(-1, 9), gW,
+                        x.new_zeros(x.shape[0], x.shape[1] - L.X_BODY_DIM)), dim=-1)
         gn = torch.cat((gp, gnR, gW), dim=-1)
         return gx, gn

@@ -46,12 +46,15 @@ def flat_reference(traj: TrajectorySamples, gravity: float = 9.81) -> torch.Tens
     return torch.cat((traj.pos, traj.vel, acc, y0[..., None], W, dW, R.reshape(B, N, 9)), dim=-1)
 
 
-def initial_states(ref: torch.Tensor) -> tuple:
-    """Plant and observer states ``(B,18), (B,24)`` at rest on the reference's first sample:
-    position, velocity, attitude and body rate of the reference; the observer starts at
-    the true state with zero disturbance estimate."""
+def initial_states(ref: torch.Tensor, mass: float = 1.0, gravity: float = 9.81) -> tuple:
+    """Plant and observer states ``(B,22), (B,24)`` on the reference's first sample:
+    position, velocity, attitude and body rate of the reference, the motors already
+    delivering the flatness thrust ``m |g e3 − a_d|`` (N) and zero torque; the observer
+    starts at the true state with zero disturbance estimate."""
     r0 = ref[:, 0]
-    x0 = torch.cat((r0[:, L.R_P], r0[:, L.R_V], r0[:, L.R_RREF], r0[:, L.R_W]), dim=-1)
+    ge3 = r0.new_tensor((0.0, 0.0, gravity))
+    f0 = mass * (ge3 - r0[:, L.R_A]).norm(dim=-1, keepdim=True)
     z = torch.zeros_like(r0[:, :3])
+    x0 = torch.cat((r0[:, L.R_P], r0[:, L.R_V], r0[:, L.R_RREF], r0[:, L.R_W], f0, z), dim=-1)
     xh0 = torch.cat((r0[:, L.R_P], r0[:, L.R_V], z, r0[:, L.R_RREF], r0[:, L.R_W], z), dim=-1)
     return x0, xh0

@@ -21,6 +21,7 @@ import torch
 from .disturbances import WindProfile, sample_disturbance
 from .reference import flat_reference, initial_states
 from .trajectories import TRAJECTORY_KINDS, TrajectorySamples, sample_min_snap, sample_trajectory
+from .vehicles import SIH_QUADX, VehicleParams
 
 KINDS = tuple(TRAJECTORY_KINDS) + ("min_snap",)
 
@@ -54,7 +55,7 @@ class TaskBatch:
     ref: torch.Tensor            # (B, N, 25)
     dist: torch.Tensor           # (B, N, 6)
     noise: torch.Tensor          # (B, N+1, 9)
-    x0: torch.Tensor             # (B, 18)
+    x0: torch.Tensor             # (B, 22)
     xh0: torch.Tensor            # (B, 24)
     task_features: torch.Tensor  # (B, N, 15)
     kinds: tuple                 # trajectory kind per task
@@ -102,8 +103,10 @@ def _cat_samples(parts: Sequence[TrajectorySamples]) -> TrajectorySamples:
 
 def make_tasks(kinds: Sequence[str], speeds, winds: Sequence[WindProfile], n_steps: int, dt: float = 0.005,
                noise: SensorNoise = SensorNoise(), seed: int = 0, dtype=torch.float64, device=None,
-               min_snap_waypoints: int = 5, size: float = 2.0, altitude: float = 2.0) -> TaskBatch:
-    """Build the tasks ``kinds[i]`` at ``speeds[i]`` (m/s) in wind ``winds[i]``, deterministically from ``seed``."""
+               min_snap_waypoints: int = 5, size: float = 2.0, altitude: float = 2.0,
+               vehicle: VehicleParams = SIH_QUADX) -> TaskBatch:
+    """Build the tasks ``kinds[i]`` at ``speeds[i]`` (m/s) in wind ``winds[i]``, deterministically
+    from ``seed``; ``vehicle`` sets the initial motor thrust (the flight starts on the reference)."""
     B = len(kinds)
     speeds = torch.as_tensor(speeds, dtype=torch.float64).reshape(-1)
     if speeds.numel() == 1:
@@ -129,7 +132,7 @@ def make_tasks(kinds: Sequence[str], speeds, winds: Sequence[WindProfile], n_ste
     traj = TrajectorySamples(*(getattr(traj, n)[inv] for n in ("pos", "vel", "acc", "jerk", "snap", "yaw",
                                                                  "yaw_rate", "yaw_acc", "coeffs")))
     ref = flat_reference(traj)
-    x0, xh0 = initial_states(ref)
+    x0, xh0 = initial_states(ref, vehicle.mass, vehicle.gravity)
     dist = sample_disturbance(list(winds), n_steps, dt, generator=gen, dtype=torch.float64)
     n = noise.sample(B, n_steps, gen, torch.float64, None)
     mv = lambda t: t.to(dtype=dtype, device=device)  # noqa: E731
@@ -193,7 +196,8 @@ class TaskDistribution:
     def n_steps(self) -> int:
         return int(round(self.duration / self.dt))
 
-    def sample(self, batch: int, seed: int, dtype=torch.float64, device=None) -> TaskBatch:
+    def sample(self, batch: int, seed: int, dtype=torch.float64, device=None,
+               vehicle: VehicleParams = SIH_QUADX) -> TaskBatch:
         if batch < 1:
             raise ValueError(f"batch must be >= 1, got {batch}")
         g = torch.Generator().manual_seed(int(seed))
@@ -204,4 +208,4 @@ class TaskDistribution:
         winds = [WindProfile(force=float(self.force * a), torque=float(self.torque * b), gust_count=self.gusts,
                              gust_force=self.gust_force, gust_torque=self.gust_torque) for a, b in u.tolist()]
         return make_tasks(kinds, speeds, winds, self.n_steps, self.dt, self.noise, seed=seed * 7919 + 1,
-                          dtype=dtype, device=device)
+                          dtype=dtype, device=device, vehicle=vehicle)

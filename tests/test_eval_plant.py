@@ -90,15 +90,16 @@ def test_ideal_plant_is_the_training_model():
     B = 4
     x = level_state(B)
     x[:, L.X_W] = 0.5 * torch.randn(B, 3, generator=g, dtype=F64)
-    plant, dyn = EvalPlant(V, IDEAL, B), QuadrotorDynamics(V, 0.005)
+    plant, dyn = EvalPlant(V, IDEAL, B), QuadrotorDynamics(V, 0.005, motor_lag=False)
     plant.reset(x)
+    x = torch.cat((x, torch.zeros(B, 4, dtype=F64)), -1)  # the training model's actuated-wrench state
     for _ in range(100):
         u = torch.cat((9 + torch.rand(B, 1, generator=g, dtype=F64),
                        0.05 * torch.randn(B, 3, generator=g, dtype=F64)), -1)
         d = 0.3 * torch.randn(B, 6, generator=g, dtype=F64)
         x = dyn.step(x, u, d)
         plant.step(u, d, 0.005)
-    torch.testing.assert_close(plant.state, x, rtol=0, atol=1e-9)
+    torch.testing.assert_close(plant.state, x[:, :L.X_BODY_DIM], rtol=0, atol=1e-9)
 
 
 def test_motor_lag_saturation_and_drag_are_the_documented_ones():
@@ -147,7 +148,8 @@ def test_measurement_latency_reads_the_older_state():
 
 def test_close_to_the_training_model_in_hover_and_slow_flight_not_in_fast_flight():
     """Same controller (default gains) on both plants for 1 s, no noise: hover identical,
-    0.5 m/s a few cm apart (the ESO absorbs drag and lag), 4 m/s tens of cm apart."""
+    0.5 m/s a few cm apart (the ESO absorbs drag), 4 m/s tens of cm apart (drag, rotor
+    saturation, latency; both plants have the motor lag)."""
     N, B = 200, 3
     tasks = make_tasks(["circle_2d"] * B, [0.0, 0.5, 4.0], [WindProfile()] * B, N, noise=SensorNoise(0, 0, 0))
     art = default_artefact()

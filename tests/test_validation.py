@@ -55,7 +55,7 @@ def test_nan_in_reference():
 
 
 @pytest.mark.parametrize("name,bad,match", [
-    ("x0", lambda t: t[:, :17], r"x0 must have shape \(2, 18\)"),
+    ("x0", lambda t: t[:, :17], r"x0 must have shape \(2, 22\)"),
     ("dist", lambda t: t[:, :-1], r"dist must have shape \(2, 10, 6\)"),
     ("noise", lambda t: t[:, :-1], r"noise must have shape \(2, 11, 9\)"),
 ])

@@ -69,8 +69,11 @@ def _case(kind, veh, gen):
     if target is not None:
         W = (target / STEP_DT) * _dirs(gen)
         tau = _torque_holding(W, d[:, L.D_TAU], J)
-    x = torch.cat((p, v, R.reshape(B, 9), W), dim=-1)
     u = torch.cat((f, tau), dim=-1)
+    # the actuated wrench state: equal to the command where a case needs the command to
+    # reach the body exactly (targets above); off it in the random case, so the lag is exercised
+    u_a = u + 0.3 * torch.randn(B, 4, generator=gen, dtype=DT) if kind == "random" else u.clone()
+    x = torch.cat((p, v, R.reshape(B, 9), W, u_a), dim=-1)
     return x, u, d, target
 
 

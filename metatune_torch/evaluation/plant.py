@@ -184,9 +184,13 @@ class EvalPlant:
     # -- state ---------------------------------------------------------------------------
     def reset(self, x0: torch.Tensor, rotor_thrust: Optional[torch.Tensor] = None):
         """Start from ``x0`` (B,18) at time 0, rotors at ``rotor_thrust`` (B,4) N or, if None,
-        each at a quarter of the hover thrust ``m g / 4``; clears the latency buffer."""
-        if tuple(x0.shape) != (self.B, L.X_DIM):
-            raise ValueError(f"plant.reset: x0 must have shape ({self.B}, {L.X_DIM}), got {tuple(x0.shape)}")
+        each at a quarter of the hover thrust ``m g / 4``; clears the latency buffer. A
+        training-model state (B,22) is accepted too: its rigid-body part is used (this plant
+        keeps per-rotor thrusts instead of the lagged wrench)."""
+        if x0.dim() == 2 and x0.shape[1] == L.X_DIM:
+            x0 = x0[:, :L.X_BODY_DIM]
+        if tuple(x0.shape) != (self.B, L.X_BODY_DIM):
+            raise ValueError(f"plant.reset: x0 must have shape ({self.B}, {L.X_BODY_DIM}), got {tuple(x0.shape)}")
         if not bool(torch.isfinite(x0).all()):
             raise ValueError("plant.reset: x0 contains NaN or inf")
         self._x = x0.to(dtype=self.dtype, device=self.device).clone()

@@ -107,7 +107,8 @@ class Trainer:
         self.config = config or {}
         self.gradient_fn = gradient_fn
         self.history, self.step = [], 0
-        self.val_tasks = tasks.sample(cfg.val_batch, seed=cfg.val_seed, dtype=dtype, device=self.device)
+        self.val_tasks = tasks.sample(cfg.val_batch, seed=cfg.val_seed, dtype=dtype, device=self.device,
+                                      vehicle=loop.dynamics.vehicle)
         if cfg.resume:
             ck = load_checkpoint(cfg.resume)
             self.tunable.load_state_dict(ck["tunable"])
@@ -119,7 +120,7 @@ class Trainer:
     def train_tasks(self, step: int) -> TaskBatch:
         """This rank's shard of the step's batch (the whole batch in one process)."""
         tasks = self.tasks.sample(self.cfg.batch, seed=self.seed * 1_000_003 + step, dtype=self.dtype,
-                                  device=self.device)
+                                  device=self.device, vehicle=self.loop.dynamics.vehicle)
         if self.world == 1:
             return tasks
         per = self.cfg.batch // self.world
