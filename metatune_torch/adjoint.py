@@ -93,6 +93,8 @@ class _AdjointRollout(torch.autograd.Function):
         g_params = (None,) * ctx.n_params
         if source is not None and any(need[10:]):
             params = source.params()
+            if source.grad_hook is not None:
+                g_gains = source.grad_hook(g_gains)
             with torch.enable_grad():
                 out = source.policy(feats.reshape(B * J, -1))
                 grads = torch.autograd.grad(out, params, g_gains.reshape(B * J, -1), allow_unused=True)

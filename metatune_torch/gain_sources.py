@@ -30,6 +30,7 @@ class PolicyGains:
     policy: torch.nn.Module
     features: Callable
     period_steps: int
+    grad_hook: Optional[Callable] = None  # applied to ∂L/∂Θ (B,J,18) before the policy's chain rule
 
     def __post_init__(self):
         if int(self.period_steps) < 1:

@@ -9,7 +9,11 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from metatune_torch.artefact import load_artefact
+from metatune_torch.disturbances import WindProfile
+from metatune_torch.gains import DEFAULT_GAINS, GAIN_NAMES, GainBounds, default_gains
+from metatune_torch.tasks import SensorNoise, make_tasks
 from metatune_torch.training.build import build_trainer
+from metatune_torch.training.gauss_newton import attenuation_hook, gauss_newton_matrix
 
 CONF = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "conf")
 TINY = ["task.duration=0.25", "task.kinds=[circle_2d,figure8]", "trainer.batch=2", "trainer.val_batch=2",
@@ -25,9 +29,11 @@ def params_of(trainer):
     return [p.detach().clone() for p in trainer.tunable.parameters()]
 
 
-@pytest.mark.parametrize("mode", ["metatune", "adj_fixed", "adj_adaptive"])
-def test_each_mode_runs_and_exports(tmp_path, mode):
-    cfg = compose_cfg(f"mode={mode}", "trainer.steps=2")
+@pytest.mark.parametrize("mode,gn", [("metatune", False), ("adj_fixed", False), ("adj_adaptive", False),
+                                     ("dt_base", False), ("dt_fixed", False), ("dt_adaptive_history", False),
+                                     ("dt_adaptive_ctg", False), ("metatune", True), ("adj_fixed", True)])
+def test_each_mode_runs_and_exports(tmp_path, mode, gn):
+    cfg = compose_cfg(f"mode={mode}", "trainer.steps=2", f"trainer.gauss_newton={str(gn).lower()}")
     trainer = build_trainer(cfg, str(tmp_path))
     before = params_of(trainer)
     res = trainer.fit()
@@ -36,8 +42,36 @@ def test_each_mode_runs_and_exports(tmp_path, mode):
     assert os.path.isfile(tmp_path / "checkpoint.pt")
     art = load_artefact(res["artefact"])
     assert art.mode == mode and art.is_policy == (mode == "metatune")
-    if mode == "adj_adaptive":
+    if mode in ("adj_adaptive", "dt_adaptive_history", "dt_adaptive_ctg"):
         assert art.gains.shape == (5, 18)  # 0.25 s / (10 × 5 ms)
+    if mode == "dt_base":  # DiffTune's baseline tunes the controller only
+        torch.testing.assert_close(art.gains[0, 12:], torch.tensor(DEFAULT_GAINS[12:], dtype=art.gains.dtype),
+                                   rtol=1e-5, atol=0)
+
+
+def test_gauss_newton_attenuation_shrinks_an_update_the_loss_cannot_see(loop):
+    """On a level circle at constant heading with no torque disturbance and no noise the yaw
+    channel barely moves (only through the tilt's coupling), so the rollout hardly sees k_R,z:
+    H is ~1e-5 of its largest entry there. A gradient with a component along it loses
+    (almost all of) that component and keeps the well-excited one."""
+    tasks = make_tasks(["circle_2d"] * 2, [2.0, 3.0], [WindProfile(force=1.0, force_dir=(1.0, 0.0, 0.0))] * 2, 120,
+                       noise=SensorNoise(0, 0, 0))
+    gains = default_gains(2, 1)
+    H = gauss_newton_matrix(loop, gains, tasks)
+    assert H.shape == (2, 1, 18, 18)
+    kRz = GAIN_NAMES.index("kR_z")
+    assert float(H[..., kRz, kRz].abs().max()) < 1e-4 * float(H.diagonal(dim1=-2, dim2=-1).max())
+    hook = attenuation_hook(gains, H, GainBounds.default(), rel_eps=1e-3)
+    lo, hi = GainBounds.default().tensors(gains)
+    D = (gains - lo) * (hi - gains) / (hi - lo)
+    lam, V = torch.linalg.eigh(D.unsqueeze(-1) * H * D.unsqueeze(-2))
+    top = V[..., -1]  # best-excited direction, in the optimizer's coordinates
+    e = torch.zeros_like(gains)
+    e[..., kRz] = 1.0
+    g = top / D + e / D  # its gradient in gain space: one visible, one invisible component
+    out = D * hook(g)   # back in the optimizer's coordinates
+    assert float((out * e).sum(-1).abs().max()) < 0.05
+    assert float((out * top).sum(-1).min()) > 0.99
 
 
 def test_kill_and_resume_gives_the_same_parameters(tmp_path):

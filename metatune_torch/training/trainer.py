@@ -35,7 +35,9 @@ from ..artefact import Artefact
 from ..closed_loop import ClosedLoop
 from ..rollout import rollout
 from ..tasks import TaskBatch, TaskDistribution
+from ..gain_sources import PolicyGains
 from .checkpoint import load_checkpoint, save_checkpoint
+from .gauss_newton import attenuation_hook, gauss_newton_matrix
 from .tb import TBLogger
 from .tunables import PolicyTunable
 
@@ -98,6 +100,7 @@ class Trainer:
             raise ValueError(f"trainer.batch ({cfg.batch}) must be a multiple of the number of processes ({self.world})")
         self.seed, self.dtype, self.device = int(seed), dtype, torch.device(device)
         self.tunable = tunable.to(dtype=dtype, device=self.device)
+        self.bounds = tunable.policy.bounds if isinstance(tunable, PolicyTunable) else tunable.bounds
         self.optimizer = optimizer(self.tunable.parameters())
         self.out_dir = cfg.resume or out_dir
         os.makedirs(self.out_dir, exist_ok=True)
@@ -137,6 +140,13 @@ class Trainer:
         if self.gradient_fn is not None:  # forward-sensitivity baselines
             return self.gradient_fn(self, src, tasks)
         loss, ro = adjoint_loss(self.loop, src, *tasks.inputs(), task_features=tasks.task_features, path=self.cfg.path)
+        if self.cfg.gauss_newton:  # filter ∂L/∂Θ before it reaches the tunable's parameters
+            hook = attenuation_hook(ro.gains, gauss_newton_matrix(self.loop, ro.gains, tasks), self.bounds,
+                                    self.cfg.gn_rel_eps)
+            if isinstance(src, PolicyGains):
+                src.grad_hook = hook
+            else:
+                src.register_hook(hook)
         ok = ~ro.crashed
         n_ok = float(self.all_sum(ok.sum().to(loss.dtype)))  # healthy tasks on all ranks
         if n_ok:
