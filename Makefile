@@ -21,8 +21,13 @@ install: $(VENV)/.installed
 test: install
 	$(PY) -m pytest -q tests
 
+# the main job on the embedded default: a short MetaTune training, then the Table II grid
+# (one seed, 5 s flights) for the trained policy against the default gains on the
+# higher-fidelity evaluation plant. Outputs under outputs/quick/.
+RUN ?= outputs/quick
 train: install
-	$(PY) benchmarks/nominal_tracking.py --quick
+	$(PY) train.py experiment=quick hydra.run.dir=$(RUN)/train
+	$(PY) evaluate.py policy=$(RUN)/train/artefact.pt grid.seeds=1 grid.duration=5 hydra.run.dir=$(RUN)/eval
 
 clean:
 	rm -rf $(VENV) outputs multirun
