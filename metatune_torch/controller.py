@@ -62,6 +62,11 @@ class GeometricController:
             c = self._const_cache[key] = (like.new_tensor(self.J), like.new_tensor((0.0, 0.0, self.g)))
         return c
 
+    def desired(self, xh, r, theta) -> torch.Tensor:
+        """The desired attitude ``R_d`` (B,3,3) the controller steers to at this estimate
+        (what an attitude setpoint to an autopilot should carry)."""
+        return self._geometry(xh, r, theta).Rd
+
     def _geometry(self, xh, r, theta) -> _Fwd:
         m = self.m
         _, ge3 = self._consts(xh)

@@ -1,0 +1,38 @@
+# @package _global_
+# PX4 over MAVLink (px4_bridge/backend.py, px4_bridge/README.md). Select it with `backend=px4`.
+# The connection comes from the top-level `px4:` block, so one override sets it for every
+# tool that talks to PX4:
+#   python evaluate.py backend=px4 px4.url=udpin:127.0.0.1:14540 baseline=<a.pt> policy=<b.pt>
+# (this file is in the _global_ package so that it can define that block next to `backend:`).
+px4:
+  url: udpin:127.0.0.1:14540      # PX4 SITL's offboard/API link sends to UDP 14540 on this host
+
+backend:
+  _target_: px4_bridge.backend.PX4Backend
+  url: ${px4.url}
+  vehicle: ${vehicle}             # the airframe PX4 flies: its rotors scale MC_* and the thrust
+  connect_timeout: 15.0           # s to wait for PX4's first HEARTBEAT
+  time_scale: 1.0                 # vehicle s per wall s: PX4_SIM_SPEED_FACTOR (lockstep SIH), 1 = real time
+  mode: rates                     # rates: SET_ATTITUDE_TARGET type_mask 128 (body rates + thrust)
+                                  # attitude: type_mask 7 (attitude + thrust)
+  setpoint_rate_hz: 100.0         # >= 50, a divisor of the artefact's control rate
+  estimate_rate_hz: 100.0         # ODOMETRY (PX4's EKF) asked for; PX4 delivers <= ~124 Hz
+  truth_rate_hz: 50.0             # HIL_STATE_QUATERNION (SIH ground truth); 0 = not asked for
+  telemetry_timeout: 0.25         # s without a new estimate -> AUTO.LAND
+  heartbeat_timeout: 3.0          # s without HEARTBEAT -> AUTO.LAND
+  max_pos_error: 4.0              # m from the reference -> divergence -> AUTO.LOITER, then AUTO.LAND
+  max_tilt_deg: 75.0              # deg -> divergence
+  max_late_fraction: 0.5          # of the last second's ticks late -> the companion cannot keep up -> hold
+  command_timeout: 0.5            # s per COMMAND_LONG try
+  command_retries: 3
+  param_rate_hz: 20.0             # PARAM_SET rate limit; each set is confirmed by PARAM_VALUE
+  param_timeout: 0.5              # s per PARAM_SET try
+  param_retries: 5
+  stream_gains: auto              # MC_* follow a policy's gains in attitude mode (auto | on | off)
+  v_max: 2.0                      # m/s, take-off / lead-in / brake chunks around the tasks
+  a_max: 3.0                      # m/s^2
+  settle_s: 1.0                   # s of hover after take-off and before landing
+  crash:
+    _target_: metatune_torch.closed_loop.CrashCriteria
+    max_tilt_deg: 90.0
+    max_pos_error: 10.0           # m

@@ -1,0 +1,369 @@
+"""The offboard loop: the tuned ESO + geometric controller on the companion, PX4 inside.
+
+Per control tick (the artefact's period ``dt``, paced on the link's clock)::
+
+    y_k  = PX4's latest estimate (ODOMETRY), extrapolated to the tick's scheduled instant
+    u_k  = OnlineController.step(y_k, r_k, task_k)      ESO + gains (fixed / schedule / policy at 20 Hz)
+    every ``send_every`` ticks: SET_ATTITUDE_TARGET     type_mask 7 (R_d, thrust) or 128 (rates, thrust)
+
+see ``setpoints.py`` for the two forms and ``params.py`` for the MC_* gains PX4 is given.
+In attitude mode with a policy, PX4's MC_* gains follow the policy through a
+:class:`params.GainStreamer`.
+
+Safety (:class:`OffboardSession`): OFFBOARD is entered as PX4 requires (setpoints streamed
+first, then DO_SET_MODE(1, 6), then arm). Every exit path goes through
+:meth:`OffboardSession.leave`, which keeps a level hover setpoint streaming while it commands
+AUTO.LAND or AUTO.LOITER, so the vehicle is never armed in OFFBOARD without setpoints; if
+the command cannot get through, PX4's own offboard-loss failsafe (COM_OF_LOSS_T) takes over.
+Triggers: no new estimate for ``telemetry_timeout`` s or no HEARTBEAT for
+``heartbeat_timeout`` s (-> land), divergence (non-finite command, position error beyond
+``max_pos_error`` m, tilt beyond ``max_tilt_deg``, or more than ``max_late_fraction`` of the
+last second's ticks late: the companion cannot keep up; -> hold, then land), Ctrl-C (-> land), PX4
+leaving OFFBOARD by itself (-> nothing is commanded: PX4 is in charge). Parameters changed
+are restored on the way out.
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import math
+from dataclasses import dataclass, fields
+from typing import Optional
+
+import numpy as np
+import torch
+
+from metatune_torch import layout as L
+from metatune_torch.online import OnlineController
+
+from . import setpoints
+from .convert import R_from_yaw, R_to_quat, yaw_from_R
+from .leadin import Chunk
+from .link import LinkError, MavLink, SetpointStreamer
+from .params import GainStreamer, ParamClient, mc_gains, thrust_to_normalised, torque_scale
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class OffboardConfig:
+    """Settings of the offboard loop (times in vehicle seconds, see ``clock.py``)."""
+
+    mode: str = "rates"               # "attitude": type_mask 7 (R_d + thrust); "rates": 128 (Ω + thrust)
+    setpoint_rate_hz: float = 100.0   # SET_ATTITUDE_TARGET rate, >= 50 (a divisor of 1/dt)
+    estimate_rate_hz: float = 100.0   # ODOMETRY asked for (PX4 delivers at most ~124 Hz)
+    truth_rate_hz: float = 50.0       # HIL_STATE_QUATERNION (SIH ground truth); 0: not asked for
+    telemetry_timeout: float = 0.25   # s without a new estimate -> land
+    heartbeat_timeout: float = 3.0    # s without HEARTBEAT -> land
+    max_pos_error: float = 4.0        # m, estimate vs reference -> divergence
+    max_tilt_deg: float = 75.0        # deg -> divergence
+    max_rate_sp: float = 10.0         # rad/s, clamp of rate setpoints
+    max_late_fraction: float = 0.5    # of the ticks of the last second more than one period late -> hold
+    extrapolate_max: float = 0.05     # s, longest extrapolation of a telemetry sample
+    prestream_s: float = 0.5          # s of setpoints before asking for OFFBOARD
+    command_timeout: float = 0.5      # s per COMMAND_LONG try
+    command_retries: int = 3
+    param_rate_hz: float = 20.0       # PARAM_SET rate limit
+    param_timeout: float = 0.5        # s per PARAM_SET try
+    param_retries: int = 5
+    stream_gains: str = "auto"        # "auto": in attitude mode with a policy; "on"; "off"
+    v_max: float = 2.0                # m/s, take-off / lead-in / brake chunks
+    a_max: float = 3.0                # m/s²
+    settle_s: float = 1.0             # s of hover after take-off and before landing
+    on_divergence: str = "AUTO.LOITER"
+    on_telemetry_loss: str = "AUTO.LAND"
+    on_interrupt: str = "AUTO.LAND"
+    hold_before_land_s: float = 2.0   # s in hold after a divergence, then land
+    land_timeout: float = 30.0        # s to wait for touchdown and disarm
+
+    def __post_init__(self):
+        if self.mode not in setpoints.MODES:
+            raise ValueError(f"offboard.mode must be one of {sorted(setpoints.MODES)}, got {self.mode!r}")
+        if not self.setpoint_rate_hz >= 50.0:
+            raise ValueError(f"offboard.setpoint_rate_hz must be >= 50 Hz, got {self.setpoint_rate_hz}")
+        if self.stream_gains not in ("auto", "on", "off"):
+            raise ValueError(f"offboard.stream_gains must be auto, on or off, got {self.stream_gains!r}")
+        for name in ("on_divergence", "on_telemetry_loss", "on_interrupt"):
+            if getattr(self, name) not in ("AUTO.LAND", "AUTO.LOITER"):
+                raise ValueError(f"offboard.{name} must be AUTO.LAND or AUTO.LOITER, got {getattr(self, name)!r}")
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"offboard.{f.name} must be finite and >= 0, got {v}")
+
+    @classmethod
+    def from_kwargs(cls, kw: dict) -> "OffboardConfig":
+        known = {f.name for f in fields(cls)}
+        bad = sorted(set(kw) - known)
+        if bad:
+            raise ValueError(f"unknown offboard setting(s) {bad}; known: {sorted(known)}")
+        return cls(**kw)
+
+
+class Aborted(RuntimeError):
+    """The flight stopped early; ``action`` is the mode commanded (None: PX4 took over)."""
+
+    action: Optional[str] = None
+
+
+class TelemetryLost(Aborted):
+    pass
+
+
+class Diverged(Aborted):
+    pass
+
+
+class LeftOffboard(Aborted):
+    pass
+
+
+class OffboardSession:
+    """Entering and (always safely) leaving OFFBOARD; see the module docstring."""
+
+    def __init__(self, link: MavLink, cfg: OffboardConfig, vehicle, params: ParamClient):
+        self.link, self.cfg, self.vehicle, self.params = link, cfg, vehicle, params
+        self.type_mask = setpoints.MODES[cfg.mode]
+        self.active = False
+        self._yaw = 0.0
+
+    def _level(self, thrust: float, attitude: bool = False):
+        """A level attitude (current heading), or zero rates in rates mode unless ``attitude``,
+        with ``thrust`` (normalised)."""
+        if attitude or self.cfg.mode == "attitude":
+            self.link.send_attitude_target(self.type_mask, q=R_to_quat(R_from_yaw(self._yaw)), thrust=thrust)
+        else:
+            self.link.send_attitude_target(self.type_mask, rates=(0.0, 0.0, 0.0), thrust=thrust)
+
+    def enter(self):
+        """Stream idle setpoints, switch to OFFBOARD, arm (in that order, as PX4 requires)."""
+        est = self.link.wait_estimate(2.0)
+        self._yaw = yaw_from_R(est.R)
+        streamer = SetpointStreamer(self.link, lambda: self._level(0.0), 50.0).start()
+        try:
+            self.link.clock.sleep(self.cfg.prestream_s)
+            kw = dict(timeout=self.cfg.command_timeout, retries=self.cfg.command_retries)
+            self.link.set_mode("OFFBOARD", **kw)
+            self.link.wait_mode("OFFBOARD", 2.5)
+            self.link.arm(**kw)
+            self.link.wait_armed(True, 2.5)
+            self.active = True
+            log.info("OFFBOARD and armed (type_mask %d)", self.type_mask)
+        except BaseException:
+            streamer.stop()
+            self._cleanup_after_failed_entry()
+            raise
+        streamer.stop()
+
+    def _cleanup_after_failed_entry(self):
+        try:
+            if self.link.armed:
+                self.link.disarm(timeout=self.cfg.command_timeout, retries=self.cfg.command_retries)
+            if self.link.mode_name == "OFFBOARD":
+                self.link.set_mode("AUTO.LOITER", timeout=self.cfg.command_timeout, retries=1)
+        except LinkError as e:
+            log.error("after a failed OFFBOARD entry: %s", e)
+
+    def leave(self, action: str, reason: str, normal: bool = False) -> bool:
+        """Command ``action`` (AUTO.LAND / AUTO.LOITER) while a level hover setpoint keeps the
+        offboard signal alive; then restore parameters. Returns whether PX4 accepted."""
+        log.log(logging.INFO if normal else logging.WARNING, "leaving OFFBOARD (%s): commanding %s", reason, action)
+        est = self.link.estimate
+        if est is not None:
+            self._yaw = yaw_from_R(est.R)
+        hover = thrust_to_normalised(self.vehicle.hover_thrust, self.vehicle)
+        ok = False
+        # a level attitude in either mode: zero rates would hold whatever tilt the vehicle has
+        with SetpointStreamer(self.link, lambda: self._level(hover, attitude=True), 50.0):
+            try:
+                self.link.set_mode(action, timeout=self.cfg.command_timeout, retries=self.cfg.command_retries)
+                ok = True
+            except LinkError as e:
+                log.error("could not command %s (%s); PX4's offboard-loss failsafe (COM_OF_LOSS_T) takes over",
+                          action, e)
+        self.active = False
+        self.restore_params()
+        return ok
+
+    def restore_params(self) -> bool:
+        """Restore what was changed if the link is alive (else log what is left: a later
+        call, e.g. ``PX4Backend.close``, tries again). Returns whether nothing is left."""
+        if not self.params.original:
+            return True
+        if self.link.heartbeat_age() > self.cfg.heartbeat_timeout or \
+                self.link.estimate_age() > 2 * self.cfg.telemetry_timeout:
+            log.error("link lost: parameters NOT restored yet: %s", self.params.original)
+            return False
+        return not self.params.restore()
+
+    def land(self, reason: str = "done") -> bool:
+        """AUTO.LAND and wait for touchdown and disarm (PX4 disarms itself after landing)."""
+        if not self.leave("AUTO.LAND", reason, normal=True):
+            return False
+        try:
+            self.link.wait_armed(False, self.cfg.land_timeout)
+            log.info("landed and disarmed")
+            return True
+        except LinkError:
+            if self.link.landed_state == 1 and self.link.armed:  # MAV_LANDED_STATE_ON_GROUND
+                try:
+                    self.link.disarm(timeout=self.cfg.command_timeout, retries=self.cfg.command_retries)
+                    return True
+                except LinkError as e:
+                    log.error("could not disarm after landing: %s", e)
+            log.error("vehicle still armed %.0f s after AUTO.LAND", self.cfg.land_timeout)
+            return False
+
+
+class OffboardLoop:
+    """Runs reference chunks through an :class:`OnlineController` against PX4."""
+
+    def __init__(self, link: MavLink, artefact, cfg: OffboardConfig, params: ParamClient, airframe=None):
+        self.link, self.art, self.cfg, self.params = link, artefact, cfg, params
+        # the flown airframe's rotors scale MC_* and thrust; the controller keeps the artefact's model
+        self.vehicle, self.dt = airframe or artefact.vehicle, float(artefact.dt)
+        self.send_every = max(1, int(round(1.0 / (cfg.setpoint_rate_hz * self.dt))))
+        if 1.0 / (self.send_every * self.dt) < 50.0 - 1e-9:
+            raise ValueError(f"setpoint rate {1 / (self.send_every * self.dt):.1f} Hz < 50 Hz at dt = {self.dt} s")
+        self.type_mask = setpoints.MODES[cfg.mode]
+        self.cos_tilt = math.cos(math.radians(cfg.max_tilt_deg))
+        self.streamer: Optional[GainStreamer] = None
+        self.rate_gain = None
+        self.ticks = self.overruns = self.stale = 0
+        self.compute_s, self.late_s = [], []   # per tick: controller time and start lateness, s
+        self._late = collections.deque(maxlen=max(1, int(round(1.0 / self.dt))))
+        self._t_next = None
+        self._last_est_t = None
+
+    # -- set-up ----------------------------------------------------------------------------------
+    def configure_telemetry(self) -> dict:
+        """Ask for ODOMETRY (and ground truth) at the configured rates; returns what was accepted."""
+        kw = dict(timeout=self.cfg.command_timeout, retries=self.cfg.command_retries)
+        got = {}
+        for name, rate in (("ODOMETRY", self.cfg.estimate_rate_hz), ("HIL_STATE_QUATERNION", self.cfg.truth_rate_hz)):
+            if rate <= 0:
+                continue
+            try:
+                self.link.set_message_interval(name, rate, **kw)
+                got[name] = rate
+            except LinkError as e:
+                log.warning("%s at %g Hz not available: %s", name, rate, e)
+        if "HIL_STATE_QUATERNION" in got:
+            try:
+                self.link.request_message("GPS_GLOBAL_ORIGIN", **kw)
+            except LinkError as e:
+                log.info("GPS_GLOBAL_ORIGIN not available (%s); ground truth will be aligned to the estimate", e)
+        return got
+
+    def apply_gains(self, gains: torch.Tensor) -> tuple:
+        """Set PX4's MC_* from gains (18,) (k_R = [6:9], k_Ω = [9:12]); returns (values, clamped)."""
+        g = gains.detach().cpu().double().reshape(-1).numpy()
+        values, clamped = mc_gains(g[L.G_KR], g[L.G_KW], self.vehicle, self.cfg.mode)
+        for c in clamped:
+            log.info("MC gain clamped to PX4's range: %s", c)
+        self.params.set_many(values)
+        self.rate_gain = torque_scale(self.vehicle) * np.array(
+            [self.params.current[n] for n in ("MC_ROLLRATE_P", "MC_PITCHRATE_P", "MC_YAWRATE_P")])
+        return values, clamped
+
+    def start_gain_streaming(self):
+        on = self.cfg.stream_gains == "on" or (self.cfg.stream_gains == "auto" and self.cfg.mode == "attitude"
+                                                and self.art.is_policy)
+        if on:
+            self.streamer = GainStreamer(self.params, self.vehicle, self.cfg.mode).start()
+
+    def stop_gain_streaming(self):
+        if self.streamer is not None:
+            self.streamer.stop()
+            self.streamer = None
+
+    # -- the loop ---------------------------------------------------------------------------------
+    def run(self, ctl: OnlineController, chunk: Chunk, record: Optional[dict] = None):
+        """Fly ``chunk`` (ticks k = 0..n−1); ``record`` (dict of lists) collects per-tick logs."""
+        clock = self.link.clock
+        if self._t_next is None:
+            self._t_next = clock.now()
+        for k in range(chunk.n):
+            clock.sleep_until(self._t_next)
+            now = clock.now()
+            late = now - self._t_next
+            self._late.append(late > self.dt)
+            if late > self.dt:
+                self.overruns += 1
+                if late > 0.1:  # cannot keep up: take the time as it comes, never burst to catch up
+                    self._t_next = now
+                w = self._late
+                if len(w) == w.maxlen and sum(w) > self.cfg.max_late_fraction * w.maxlen:
+                    # a controller starved of CPU flies worse than PX4's own: hand over
+                    raise _abort(Diverged, f"companion loop cannot keep up: {sum(w)} of the last {w.maxlen} "
+                                           f"ticks late by more than {self.dt * 1e3:.0f} ms", self.cfg.on_divergence)
+            t_tick, self._t_next = self._t_next, self._t_next + self.dt
+            self._tick(ctl, chunk, k, now, t_tick, record)
+            self.compute_s.append(clock.wall(clock.now() - now))
+            self.late_s.append(clock.wall(max(late, 0.0)))
+
+    def _tick(self, ctl, chunk, k, now, t_tick, record):
+        link, cfg = self.link, self.cfg
+        est = link.estimate
+        if est is None or now - est.t_rx > cfg.telemetry_timeout:
+            raise _abort(TelemetryLost, f"no estimate for {cfg.telemetry_timeout} s", cfg.on_telemetry_loss)
+        if link.heartbeat_age() > cfg.heartbeat_timeout:
+            raise _abort(TelemetryLost, f"no HEARTBEAT for {cfg.heartbeat_timeout} s", cfg.on_telemetry_loss)
+        if link.mode_name != "OFFBOARD" or not link.armed:
+            raise _abort(LeftOffboard, f"PX4 is in {link.mode_name} ({'armed' if link.armed else 'disarmed'})", None)
+        self.stale += est.t_rx == self._last_est_t
+        self._last_est_t = est.t_rx
+        # the ESO's time base is the tick schedule, so a late tick sees the state of its own
+        # instant, not a jump (the command is late, the estimate is not)
+        s = est.extrapolated(t_tick, cfg.extrapolate_max)
+        r, f = chunk.ref[k:k + 1], chunk.task_k[k:k + 1]
+        y = torch.as_tensor(s.y(), dtype=ctl.dtype)[None]
+        u = ctl.step(y, r, f)
+        gains = ctl.gains
+        if not bool(torch.isfinite(u).all()):
+            raise _abort(Diverged, "non-finite command", cfg.on_divergence)
+        err = float(np.linalg.norm(s.p - r[0, L.R_P].numpy()))
+        if err > cfg.max_pos_error:
+            raise _abort(Diverged, f"position error {err:.2f} m > {cfg.max_pos_error} m", cfg.on_divergence)
+        if s.R[2, 2] < self.cos_tilt:
+            raise _abort(Diverged, f"tilt beyond {cfg.max_tilt_deg} deg", cfg.on_divergence)
+        if k % self.send_every == 0:
+            if cfg.mode == "attitude":
+                q, thr = setpoints.attitude_setpoint(ctl.controller, ctl.xh, r, gains[:, L.G_THETA], u, self.vehicle)
+                link.send_attitude_target(self.type_mask, q=q, thrust=thr)
+            else:
+                rates, thr = setpoints.rates_setpoint(u, ctl.xh[0, L.XH_W].numpy(), self.rate_gain, self.vehicle,
+                                                      cfg.max_rate_sp)
+                link.send_attitude_target(self.type_mask, rates=rates, thrust=thr)
+        if self.streamer is not None and k % self.art.period_steps == 0:
+            g = gains[0].numpy()
+            self.streamer.update(g[L.G_KR], g[L.G_KW])
+        self.ticks += 1
+        if record is not None:
+            tr = link.truth
+            tr = tr.extrapolated(t_tick, cfg.extrapolate_max) if tr is not None and now - tr.t_rx < 0.2 else None
+            record["pos_est"].append(s.p)
+            record["pos_true"].append(tr.p if tr is not None else np.full(3, np.nan))
+            record["att_true"].append(tr.R.reshape(9) if tr is not None else np.full(9, np.nan))
+            record["att_est"].append(s.R.reshape(9))
+            record["gains"].append(gains[0].numpy().copy())
+            record["u"].append(u[0].numpy().copy())
+
+
+def _abort(cls, reason: str, action: Optional[str]):
+    e = cls(reason)
+    e.action = action
+    return e
+
+
+def new_record() -> dict:
+    return {k: [] for k in ("pos_est", "pos_true", "att_true", "att_est", "gains", "u")}
+
+
+def handover(new: OnlineController, old: Optional[OnlineController]) -> OnlineController:
+    """Continue ``old``'s observer in ``new`` (next chunk): estimate, last command and gains
+    carry over, so the ESO update of the first tick is not skipped."""
+    if old is not None and old.xh is not None:
+        new.reset(old.xh)
+        new.u, new.gains = old.u, old.gains
+    return new

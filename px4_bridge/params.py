@@ -1,0 +1,270 @@
+"""PX4 parameters: confirmed, rate-limited, restored; and the k_R, k_Ω -> MC_* mapping.
+
+:class:`ParamClient` sets parameters the way MAVProxy does: one PARAM_SET at a time,
+spaced by ``1 / rate_hz``, each confirmed by the PARAM_VALUE PX4 answers with (same name,
+value equal to the float32 that was sent) and resent on a timeout or a mismatch. Before a
+parameter is first changed its current value is read and remembered; :meth:`restore`
+writes every remembered value back (also on ``with`` exit).
+
+Gain mapping (derivation; frames body FRD, gains per axis). PX4's inner loops are
+
+    attitude:  Ω_sp = P_att ∘ e_q,           e_q = 2 Im(q⁻¹ q_d) ≈ −e_R (Lee's e_R, small angles)
+    rate:      τ_n  = K (P_rate ∘ (Ω_sp − Ω) + I + D Ω̇)   (normalised torque, −1..1)
+    mixer:     τ    = S ∘ τ_n                 (N·m, PX4's normalised quad-X allocation)
+
+and the companion's geometric controller is ``τ = −k_R ∘ e_R − k_Ω ∘ (Ω − Ω_c) + (feed-forward
+and −d̂_τ)``. Writing it as a cascade, ``τ = k_Ω ∘ (Ω_sp − Ω) + …`` with
+``Ω_sp = Ω_c − (k_R / k_Ω) ∘ e_R``, and matching term by term (K = 1, I = D = 0)::
+
+    MC_ROLL_P  = k_R,x / k_Ω,x     MC_PITCH_P = k_R,y / k_Ω,y     MC_YAW_P = k_R,z / k_Ω,z
+    MC_ROLLRATE_P = k_Ω,x / S_x    MC_PITCHRATE_P = k_Ω,y / S_y   MC_YAWRATE_P = k_Ω,z / S_z
+
+each clamped to its PX4 range (``px4.PARAMS``). ``S`` is the torque a normalised command of 1
+produces. PX4 normalises the roll/pitch columns of its quad-X mix to ±1/√2 per rotor and
+the yaw column to ±1, and SIH (like ``EvalPlant``) models rotor i's thrust as
+``u_i · max_rotor_thrust``, its roll/pitch lever as ``arm`` and its drag torque as
+``u_i · max_rotor_torque``, so::
+
+    S_x = S_y = 4 · arm · max_rotor_thrust / √2 = 2√2 · arm · T_max   (2.83 N·m for the SIH quad-X)
+    S_z = 4 · max_rotor_torque                                        (0.40 N·m)
+
+Assumptions: a symmetric quad-X with PX4's default (normalised) allocation, linear thrust
+(``THR_MDL_FAC = 0``, as in SIH), small attitude errors (``e_q ≈ −e_R``; ``2 sin(θ/2)`` vs
+``sin θ`` beyond), ``MC_*RATE_K = 1``. What PX4 cannot express is lost in attitude mode: the
+feed-forward ``Ω_c`` (PX4 adds only a yaw rate), the gyroscopic and ``J Ω̇_d`` terms and the
+torque-disturbance compensation ``−d̂_τ``; PX4's own rate integrator (left at its value in
+attitude mode) takes over the last one. In rates mode the bridge sends the torque-equivalent
+rate ``Ω_sp = Ω̂ + τ / (S ∘ P_rate)`` (``setpoints.py``), which makes PX4's rate P loop
+reproduce the controller's full torque, so there ``I`` and ``D`` are set to 0 (an integrator
+would fight the ESO's ``d̂_τ``) and a clamped ``P_rate`` changes nothing but the fast gyro
+damping. Example, SIH with k_R = (4, 4, 2), k_Ω = (0.8, 0.8, 0.5) (``gains.DEFAULT_GAINS`` when
+this was written): MC_ROLL_P = MC_PITCH_P = 5.0, MC_YAW_P = 4.0, MC_ROLLRATE_P = 0.283,
+MC_YAWRATE_P = 0.6 (1.25 clamped), next to PX4's stock 6.5 / 2.8 / 0.15 / 0.2.
+
+Thrust: ``u = f / (4 · max_rotor_thrust)`` (PX4's collective thrust 0..1; hover 9.81/20 = 0.49
+for SIH, which DESIGN §8 measured to within 2 %).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import struct
+import threading
+from typing import Dict, Optional
+
+import numpy as np
+
+from . import px4
+from .link import M, LinkTimeout, MavLink
+
+log = logging.getLogger(__name__)
+
+ATT_P = ("MC_ROLL_P", "MC_PITCH_P", "MC_YAW_P")
+RATE_P = ("MC_ROLLRATE_P", "MC_PITCHRATE_P", "MC_YAWRATE_P")
+RATE_I = ("MC_ROLLRATE_I", "MC_PITCHRATE_I", "MC_YAWRATE_I")
+RATE_D = ("MC_ROLLRATE_D", "MC_PITCHRATE_D", "MC_YAWRATE_D")
+RATE_FF = ("MC_ROLLRATE_FF", "MC_PITCHRATE_FF", "MC_YAWRATE_FF")
+RATE_K = ("MC_ROLLRATE_K", "MC_PITCHRATE_K", "MC_YAWRATE_K")
+
+
+class ParamError(RuntimeError):
+    pass
+
+
+def torque_scale(vehicle) -> np.ndarray:
+    """``S`` (3,) N·m per unit of PX4's normalised torque (roll, pitch, yaw), see the module docstring."""
+    s = 2.0 * math.sqrt(2.0) * vehicle.arm * vehicle.max_rotor_thrust
+    return np.array([s, s, 4.0 * vehicle.max_rotor_torque])
+
+
+def thrust_to_normalised(f: float, vehicle) -> float:
+    """Collective thrust ``f`` (N) -> PX4's normalised thrust in [0, 1]."""
+    return min(max(float(f) / (4.0 * vehicle.max_rotor_thrust), 0.0), 1.0)
+
+
+def normalised_to_thrust(u: float, vehicle) -> float:
+    return float(u) * 4.0 * vehicle.max_rotor_thrust
+
+
+def mc_gains(kR, kW, vehicle, mode: str = "rates") -> tuple:
+    """MC_* values for controller gains ``k_R`` (N·m/rad) and ``k_Ω`` (N·m/(rad/s)), each (3,)
+    body FRD, and the names that had to be clamped into PX4's range.
+
+    ``mode`` "attitude": attitude P and rate P (I, D, FF left as they are);
+    "rates": rate P with I = D = FF = 0 (see the module docstring). K = 1 in both."""
+    if mode not in ("attitude", "rates"):
+        raise ValueError(f"mode must be 'attitude' or 'rates', got {mode!r}")
+    kR, kW = np.asarray(kR, dtype=np.float64).reshape(3), np.asarray(kW, dtype=np.float64).reshape(3)
+    if not (np.all(np.isfinite(kR)) and np.all(np.isfinite(kW)) and np.all(kW > 0) and np.all(kR >= 0)):
+        raise ValueError(f"gains must be finite with k_R >= 0 and k_Ω > 0, got k_R={kR.tolist()} k_Ω={kW.tolist()}")
+    raw = dict(zip(RATE_P, kW / torque_scale(vehicle)))
+    raw.update(dict.fromkeys(RATE_K, 1.0))
+    if mode == "attitude":
+        raw.update(dict(zip(ATT_P, kR / kW)))
+    else:
+        raw.update(dict.fromkeys(RATE_I + RATE_D + RATE_FF, 0.0))
+    out, clamped = {}, []
+    for name, v in raw.items():
+        c = px4.PARAMS[name].clamp(v)
+        if not math.isclose(c, v, rel_tol=1e-9, abs_tol=1e-12):
+            clamped.append(f"{name} {v:.4g} -> {c:.4g}")
+        out[name] = c
+    return out, clamped
+
+
+def _f32(v: float) -> float:
+    return struct.unpack("<f", struct.pack("<f", float(v)))[0]
+
+
+class ParamClient:
+    """Set/get PX4 parameters over ``link`` (module docstring). Thread-safe."""
+
+    def __init__(self, link: MavLink, *, rate_hz: float = 20.0, timeout: float = 0.5, retries: int = 5):
+        if not rate_hz > 0:
+            raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        self.link, self.period, self.timeout, self.retries = link, 1.0 / rate_hz, timeout, retries
+        self.original: Dict[str, float] = {}
+        self.current: Dict[str, float] = {}
+        self.sent = self.resent = 0
+        self._lock = threading.RLock()
+        self._last_send = -math.inf
+
+    def _pace(self):
+        clock = self.link.clock
+        clock.sleep(self._last_send + self.period - clock.now())
+        self._last_send = clock.now()
+
+    def _wait_value(self, name: str, seq0: int) -> Optional[float]:
+        def got():
+            e = self.link.params.get(name)
+            return e if e is not None and e[2] > seq0 else None
+        try:
+            return self.link.wait_for(got, self.timeout, f"PARAM_VALUE {name}")[0]
+        except LinkTimeout:
+            return None
+
+    def get(self, name: str) -> float:
+        """Read ``name`` (PARAM_REQUEST_READ, retried); raises :class:`ParamError`."""
+        with self._lock:
+            for _ in range(self.retries + 1):
+                self._pace()
+                seq0 = self.link._seq
+                self.link.send("param_request_read", self.link.target_system, self.link.target_component,
+                               name.encode(), -1)
+                v = self._wait_value(name, seq0)
+                if v is not None:
+                    self.current[name] = v
+                    return v
+            raise ParamError(f"no PARAM_VALUE for {name} after {self.retries + 1} requests")
+
+    def set(self, name: str, value: float) -> float:
+        """Set ``name`` and return the confirmed value; remembers the original first."""
+        spec = px4.PARAMS.get(name)
+        is_int = spec is not None and spec.is_int
+        with self._lock:
+            if name not in self.original:
+                self.original[name] = self.get(name)
+            want = float(round(value)) if is_int else _f32(value)
+            for attempt in range(self.retries + 1):
+                self._pace()
+                seq0 = self.link._seq
+                if is_int:
+                    wire, ptype = struct.unpack("<f", struct.pack("<i", int(want)))[0], M.MAV_PARAM_TYPE_INT32
+                else:
+                    wire, ptype = want, M.MAV_PARAM_TYPE_REAL32
+                self.link.send("param_set", self.link.target_system, self.link.target_component, name.encode(),
+                               wire, ptype)
+                self.sent += 1
+                self.resent += attempt > 0
+                got = self._wait_value(name, seq0)
+                if got is not None and math.isclose(got, want, rel_tol=1e-6, abs_tol=1e-9):
+                    self.current[name] = got
+                    return got
+                log.debug("PARAM_SET %s=%g: %s (try %d)", name, want,
+                          "no answer" if got is None else f"vehicle has {got:g}", attempt + 1)
+            raise ParamError(f"could not set {name} to {want:g}: not confirmed after {self.retries + 1} tries")
+
+    def set_many(self, values: Dict[str, float]) -> Dict[str, float]:
+        return {k: self.set(k, v) for k, v in values.items()}
+
+    def restore(self) -> list:
+        """Write back every remembered original; returns the names that failed (logged)."""
+        failed = []
+        with self._lock:
+            for name, v in list(self.original.items()):
+                if self.current.get(name) == v:
+                    self.original.pop(name)
+                    continue
+                if failed and self.link.estimate_age() > 1.0:  # the link is down: do not wait out every name
+                    failed.append(name)
+                    continue
+                try:
+                    self.set(name, v)
+                    self.original.pop(name)
+                except (ParamError, OSError, RuntimeError) as e:
+                    log.error("could not restore %s to %g: %s", name, v, e)
+                    failed.append(name)
+        if not failed:
+            log.info("parameters restored")
+        return failed
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.restore()
+
+
+class GainStreamer:
+    """Keeps PX4's MC_* gains following a changing target (a policy's k_R, k_Ω) from a thread.
+
+    ``update(kR, kW)`` is cheap (called at the policy's 20 Hz); the thread sends only the
+    parameters whose mapped value moved by more than ``deadband`` (relative), through the
+    confirming, rate-limited :class:`ParamClient`, so PX4 lags the policy by the time a
+    confirmed set takes (≈ 6 parameters / ``rate_hz``).
+    """
+
+    def __init__(self, client: ParamClient, vehicle, mode: str, deadband: float = 0.05):
+        self.client, self.vehicle, self.mode, self.deadband = client, vehicle, mode, deadband
+        self._target = None
+        self._cv = threading.Condition()
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name="gain-streamer", daemon=True)
+        self.updates = 0
+        self.errors = []
+
+    def start(self) -> "GainStreamer":
+        self._thread.start()
+        return self
+
+    def update(self, kR, kW):
+        with self._cv:
+            self._target = (np.array(kR, dtype=np.float64), np.array(kW, dtype=np.float64))
+            self._cv.notify()
+
+    def _run(self):
+        while True:
+            with self._cv:
+                while self._target is None and not self._stop:
+                    self._cv.wait(0.2)
+                if self._stop:
+                    return
+                kR, kW = self._target
+                self._target = None
+            want, _ = mc_gains(kR, kW, self.vehicle, self.mode)
+            for name, v in want.items():
+                cur = self.client.current.get(name)
+                if cur is not None and abs(v - cur) <= self.deadband * max(abs(cur), 1e-6):
+                    continue
+                try:
+                    self.client.set(name, v)
+                    self.updates += 1
+                except (ParamError, OSError, RuntimeError) as e:
+                    self.errors.append(str(e))
+                    log.warning("gain streaming: %s", e)
+
+    def stop(self):
+        with self._cv:
+            self._stop = True
+            self._cv.notify()
+        self._thread.join(timeout=5.0)

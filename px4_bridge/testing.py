@@ -1,0 +1,67 @@
+"""Helpers for tests and demos that run the bridge against ``peer.Px4Peer`` on loopback."""
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import time
+
+import torch
+
+log = logging.getLogger(__name__)
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that nothing is bound to right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def calibrated_time_scale(control_hz: float = 100.0, peer_hz: float = 125.0, duty: float = 0.3,
+                          lo: float = 0.2, hi: float = None) -> float:
+    """The fastest time scale (vehicle s per wall s, in [lo, hi]) at which both the bridge's
+    controller and the peer's physics need at most ``duty`` of a CPU each, measured now.
+
+    A shared or slow machine then runs a closed-loop flight in slow motion (both sides on
+    the same scale, so it is the same flight) instead of missing its deadlines. ``hi``
+    defaults to 1 (``PX4_TEST_MAX_TIME_SCALE`` raises it): faster than real time is only
+    consistent where the Python loop keeps up, which a busy 2-core machine did not (at 2×,
+    a third of the ticks were late and the flight diverged). ``PX4_TEST_TIME_SCALE`` fixes it."""
+    env = os.environ.get("PX4_TEST_TIME_SCALE")
+    if env:
+        return float(env)
+    hi = float(os.environ.get("PX4_TEST_MAX_TIME_SCALE", 1.0)) if hi is None else hi
+    from metatune_torch.artefact import Artefact
+    from metatune_torch.evaluation.plant import EvalPlant, PlantParams
+    from metatune_torch.gains import DEFAULT_GAINS
+    from metatune_torch.online import OnlineController
+    from metatune_torch.vehicles import SIH_QUADX
+
+    art = Artefact(mode="calibration", vehicle=SIH_QUADX, dt=1.0 / control_hz, gains=torch.tensor(DEFAULT_GAINS))
+    ctl = OnlineController(art, 1)
+    x = torch.zeros(1, 18, dtype=torch.float64)
+    x[0, 2], x[0, 6], x[0, 10], x[0, 14] = -1.0, 1.0, 1.0, 1.0
+    y = torch.cat((x[:, 0:3], x[:, 6:15], x[:, 15:18]), -1)
+    r = torch.zeros(1, 25, dtype=torch.float64)
+    r[0, 2], r[0, 16], r[0, 20], r[0, 24] = -1.0, 1.0, 1.0, 1.0
+    plant = EvalPlant(SIH_QUADX, PlantParams(physics_dt=1.0 / peer_hz, latency=0.008), 1)
+    plant.reset(x)
+    u = torch.tensor([[SIH_QUADX.hover_thrust, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    d, n = torch.zeros(1, 6, dtype=torch.float64), torch.zeros(1, 9, dtype=torch.float64)
+    with torch.no_grad():
+        for _ in range(5):
+            ctl.step(y, r)
+        t0 = time.perf_counter()
+        for _ in range(40):
+            ctl.step(y, r)
+        c_ctl = (time.perf_counter() - t0) / 40
+        t0 = time.perf_counter()
+        for _ in range(40):
+            plant.step(u, d, 1.0 / peer_hz)
+            plant.measure(n)
+        c_peer = (time.perf_counter() - t0) / 40
+    load = max(c_ctl * control_hz, c_peer * peer_hz)
+    scale = max(lo, min(hi, duty / load))
+    log.info("time scale %.2f (controller %.2f ms, peer tick %.2f ms per tick)", scale, c_ctl * 1e3, c_peer * 1e3)
+    return scale

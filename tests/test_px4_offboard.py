@@ -1,0 +1,212 @@
+"""px4_bridge.offboard / backend against the PX4-like peer over real UDP on 127.0.0.1:
+OFFBOARD entry order, the peer's offboard-loss failsafe, the bridge's safety exits
+(telemetry loss -> land, divergence -> hold, Ctrl-C -> land), the Hydra config, and a
+closed-loop circle flown through PX4Backend with a position RMSE bound."""
+from __future__ import annotations
+
+import _thread
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from metatune_torch.artefact import Artefact
+from metatune_torch.disturbances import WindProfile
+from metatune_torch.gains import DEFAULT_GAINS
+from metatune_torch.online import OnlineController
+from metatune_torch.tasks import make_tasks
+from metatune_torch.vehicles import SIH_QUADX
+from px4_bridge import leadin, px4
+from px4_bridge.backend import PX4Backend
+from px4_bridge.convert import yaw_from_R
+from px4_bridge.link import MavLink
+from px4_bridge.offboard import Diverged, OffboardConfig, OffboardLoop, OffboardSession, TelemetryLost
+from px4_bridge.params import ParamClient
+from px4_bridge.peer import Px4Peer
+from px4_bridge.testing import calibrated_time_scale, free_udp_port
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+FAST = {"COM_DISARM_LAND": 0.3, "MPC_LAND_SPEED": 1.5}  # quicker touchdown and disarm for tests
+
+
+def _artefact(dt=0.01):
+    return Artefact(mode="adj_fixed", vehicle=SIH_QUADX, dt=dt, gains=torch.tensor(DEFAULT_GAINS))
+
+
+@pytest.fixture
+def pair():
+    port = free_udp_port()
+    peer = Px4Peer(port, 0, boot_delay=0.2, rate_hz=125.0, params=FAST).start()
+    link = MavLink(f"udpin:127.0.0.1:{port}")
+    try:
+        link.connect(5.0)
+        yield peer, link
+    finally:
+        link.close()
+        peer.stop()
+
+
+def _session(link, **cfg):
+    cfg = OffboardConfig(**cfg)
+    params = ParamClient(link, rate_hz=100.0)
+    return OffboardSession(link, cfg, SIH_QUADX, params), cfg, params
+
+
+def test_entry_order_then_land(pair):
+    peer, link = pair
+    session, _, _ = _session(link, prestream_s=0.2)
+    session.enter()
+    assert link.armed and link.mode_name == "OFFBOARD"
+    assert session.land("test")
+    steps = [h for _, h in peer.history]
+    assert steps[:4] == ["first SET_ATTITUDE_TARGET", "mode OFFBOARD", "armed", "mode AUTO.LAND"]
+    assert steps[-1].startswith("disarmed") and not peer.armed
+
+
+def test_peer_failsafe_when_setpoints_stop(pair):
+    peer, link = pair
+    session, _, _ = _session(link, prestream_s=0.2)
+    session.enter()  # its streamer stops here: nothing keeps the offboard signal alive
+    t0 = time.monotonic()
+    link.wait_for(lambda: peer.mode_name == "AUTO.LOITER", 2.5, "offboard-loss failsafe")
+    dt = time.monotonic() - t0
+    assert 0.9 <= dt <= 1.6, dt  # COM_OF_LOSS_T = 1 s after the last setpoint
+    assert any("offboard signal lost" in e for _, e in peer.events) and peer.armed
+    link.disarm()
+
+
+def _hover_loop(link, params, cfg, position, seconds):
+    loop = OffboardLoop(link, _artefact(), cfg, params)
+    loop.apply_gains(torch.tensor(DEFAULT_GAINS))
+    chunk = leadin.hover(position, yaw_from_R(link.estimate.R), seconds, loop.dt)
+    return loop, chunk
+
+
+def test_bridge_lands_on_telemetry_loss_and_restores_params_later(pair):
+    peer, link = pair
+    session, cfg, params = _session(link, prestream_s=0.2, command_timeout=0.2, command_retries=2)
+    est = link.wait_estimate()
+    # the reference 5 cm below ground: the vehicle stays put (and the peer's physics idle)
+    loop, chunk = _hover_loop(link, params, cfg, est.p + [0.0, 0.0, 0.05], 4.0)
+    session.enter()
+    threading.Timer(0.5, peer.mute, kwargs={"downlink": True}).start()
+    t0 = time.monotonic()
+    with pytest.raises(TelemetryLost) as e:
+        loop.run(OnlineController(_artefact(), 1), chunk)
+    assert time.monotonic() - t0 < 1.5 and e.value.action == "AUTO.LAND"
+    assert not session.leave(e.value.action, str(e.value))  # the ack cannot come back ...
+    assert peer.mode_name == "AUTO.LAND"  # ... but the command got through
+    assert params.original  # not restored while the link is down
+    peer.mute(downlink=False)
+    link.wait_for(lambda: link.heartbeat_age() < 0.5 and link.estimate_age() < 0.1, 2.5, "the link back")
+    assert session.restore_params() and peer.params["MC_ROLLRATE_P"] == pytest.approx(0.15)
+
+
+def test_divergence_commands_hold(pair):
+    peer, link = pair
+    session, cfg, params = _session(link, prestream_s=0.2)
+    est = link.wait_estimate()
+    loop, chunk = _hover_loop(link, params, cfg, est.p + [8.0, 0.0, -1.0], 1.0)  # 8 m away: diverged at once
+    session.enter()
+    with pytest.raises(Diverged, match="position error") as e:
+        loop.run(OnlineController(_artefact(), 1), chunk)
+    assert e.value.action == "AUTO.LOITER"
+    assert session.leave(e.value.action, str(e.value)) and peer.mode_name == "AUTO.LOITER"
+    assert peer.params["MC_ROLLRATE_I"] == pytest.approx(0.2)  # restored on the way out
+    link.disarm()
+
+
+def test_ctrl_c_lands_and_restores(pair):
+    peer, link = pair
+    # attitude setpoints (type_mask 7) here; the circle below flies rates (128)
+    backend = PX4Backend(url=link.url, settle_s=0.3, prestream_s=0.2, param_rate_hz=100.0, mode="attitude")
+    backend.link = link  # reuse the fixture's connection
+    tasks = make_tasks(["circle_2d"], [1.0], [WindProfile()], 300, dt=0.01, altitude=1.0)
+
+    def ctrl_c_once_airborne():  # as a user would: in flight, in OFFBOARD
+        t_end = time.monotonic() + 15.0
+        while time.monotonic() < t_end:
+            if peer.mode_name == "OFFBOARD" and peer.armed and peer.plant.state[2] < -0.3:
+                return _thread.interrupt_main()
+            time.sleep(0.01)
+    threading.Thread(target=ctrl_c_once_airborne, daemon=True).start()
+    with pytest.raises(KeyboardInterrupt):
+        backend.fly(_artefact(), tasks)
+    assert peer.mode_name == "AUTO.LAND" and peer.armed and peer.plant.state[2] < -0.2
+    assert peer.type_masks.get(px4.TYPE_MASK_ATTITUDE, 0) > 50 and px4.TYPE_MASK_RATES not in peer.type_masks
+    assert all(peer.params[k] == pytest.approx(px4.PARAMS[k].default) for k in ("MC_ROLLRATE_P", "MC_YAWRATE_I"))
+    backend.link = None
+
+
+def test_hydra_backend_config_takes_the_url_from_the_px4_block():
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+
+    port = free_udp_port()
+    with initialize_config_dir(config_dir=os.path.join(ROOT, "conf"), version_base="1.3"):
+        cfg = compose(config_name="evaluate", overrides=["backend=px4", f"px4.url=udpin:127.0.0.1:{port}"])
+    assert cfg.backend.url == f"udpin:127.0.0.1:{port}" and cfg.backend._target_ == "px4_bridge.backend.PX4Backend"
+    backend = instantiate(cfg.backend)  # no network traffic until fly()
+    assert isinstance(backend, PX4Backend) and backend.link is None and backend.url.endswith(str(port))
+    assert backend.cfg.mode in ("rates", "attitude")
+
+
+@pytest.fixture(scope="module")
+def peer_process():
+    """A PX4-like peer in its own process (own GIL and CPU, like PX4), on a time scale the
+    machine can keep up with for both it and the bridge (``testing.calibrated_time_scale``)."""
+    scale = calibrated_time_scale()
+    port = free_udp_port()
+    cmd = [sys.executable, "-m", "px4_bridge.peer", "--remote-port", str(port), "--local-port", str(free_udp_port()),
+           "--rate", "125", "--time-scale", str(scale), "--boot-delay", "0.3", "--duration", "60",
+           "--est-bias", "0.05", "-0.03", "0.0"] + [a for k, v in FAST.items() for a in ("--param", f"{k}={v}")]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        yield port, scale, proc
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def test_closed_loop_circle_through_px4_backend(peer_process):
+    port, scale, proc = peer_process
+    backend = PX4Backend(url=f"udpin:127.0.0.1:{port}", time_scale=scale, connect_timeout=40.0 * scale,
+                         settle_s=0.3, prestream_s=0.3, mode="rates")
+    tasks = make_tasks(["circle_2d"], [2.0], [WindProfile()], 500, dt=0.01, altitude=1.0, size=2.0)
+    try:
+        log = backend.fly(_artefact(), tasks)
+        link = backend.link
+        assert not link.armed and link.mode_name == "AUTO.LAND"
+        assert ParamClient(link).get("MC_ROLLRATE_P") == pytest.approx(0.15)  # restored
+    finally:
+        backend.close()
+    info = log.info
+    assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+    assert not bool(log.crashed[0]) and info["aborted"] is None and info["truth_source"] == "hil_state_quaternion"
+    rmse_truth, rmse_est = info["rmse_truth"][0], info["rmse_est"][0]
+    timing = (info["overruns"], info["ticks"], info["tick_late_ms"], scale)
+    assert rmse_truth < 0.35 and rmse_est < 0.4, (rmse_truth, rmse_est, timing)
+    assert info["overruns"] < 0.3 * info["ticks"], timing  # else the time scale did not hold
+    # the peer's estimate is biased by 5.8 cm: the two errors must differ, truth is the real one
+    assert 0.03 < info["est_truth_gap_rmse"][0] < 0.12
+    assert torch.isfinite(log.pos).all() and log.gains.shape == (1, 500, 18)
+    assert np.allclose(log.gains[0, :, 6:9].numpy(), np.asarray(DEFAULT_GAINS[6:9]))
+
+
+def test_first_gains_of_a_policy_artefact():
+    from metatune_torch.policy import GainPolicy
+    from px4_bridge.telemetry import StateSample
+
+    art = Artefact(mode="metatune", vehicle=SIH_QUADX, dt=0.01, policy=GainPolicy().double())
+    tasks = make_tasks(["circle_2d"], [2.0], [WindProfile()], 10, dt=0.01)
+    est = StateSample(0.0, 0.0, np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), "test")
+    g = PX4Backend()._first_gains(art, est, tasks)  # no network: the constructor does no I/O
+    assert g.shape == (18,) and torch.allclose(g, torch.tensor(DEFAULT_GAINS, dtype=g.dtype), rtol=0.05)

@@ -1,0 +1,186 @@
+"""px4_bridge.params: confirmed, retried, rate-limited PARAM_SET over real UDP with packet
+loss; original values restored; and the k_R, k_Ω -> MC_* mapping checked against PX4-like loops."""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from metatune_torch.gains import DEFAULT_GAINS
+from metatune_torch.vehicles import SIH_QUADX, X500
+from px4_bridge import px4
+from px4_bridge.convert import R_to_quat
+from px4_bridge.link import MavLink
+from px4_bridge.params import (GainStreamer, ParamClient, ParamError, mc_gains, normalised_to_thrust,
+                               thrust_to_normalised, torque_scale)
+from px4_bridge.setpoints import rates_setpoint
+from px4_bridge.peer import Px4Peer
+from px4_bridge.peer_control import AttitudeControl, RateControl
+from px4_bridge.testing import free_udp_port
+
+
+def _pair(**peer_kw):
+    port = free_udp_port()
+    peer = Px4Peer(port, 0, boot_delay=0.2, **peer_kw).start()
+    link = MavLink(f"udpin:127.0.0.1:{port}")
+    try:
+        link.connect(5.0)
+    except BaseException:
+        peer.stop()
+        raise
+    return peer, link
+
+
+@pytest.fixture
+def pair():
+    peer, link = _pair()
+    yield peer, link
+    link.close()
+    peer.stop()
+
+
+def test_set_confirm_and_restore(pair):
+    peer, link = pair
+    with ParamClient(link) as pc:
+        assert pc.set("MC_ROLL_P", 7.25) == 7.25 and peer.params["MC_ROLL_P"] == 7.25
+        assert pc.set("COM_OBL_RC_ACT", 4) == 4.0 and peer.params["COM_OBL_RC_ACT"] == 4.0  # int32, bytewise
+        assert pc.original == {"MC_ROLL_P": 6.5, "COM_OBL_RC_ACT": 0.0}
+        assert pc.get("MC_ROLL_P") == 7.25
+    assert peer.params["MC_ROLL_P"] == 6.5 and peer.params["COM_OBL_RC_ACT"] == 0.0 and not pc.original
+
+
+def test_retries_through_packet_loss():
+    peer, link = None, None
+    for _ in range(3):  # the handshake itself can lose the first HEARTBEATs: a few tries
+        try:
+            peer, link = _pair(loss=0.25, jitter=0.03, seed=7)  # lost and reordered packets
+            break
+        except TimeoutError:
+            continue
+    assert link is not None
+    try:
+        pc = ParamClient(link, rate_hz=50.0, timeout=0.1, retries=15)
+        want = {"MC_ROLL_P": 7.0, "MC_PITCH_P": 7.5, "MC_YAW_P": 3.0, "MC_ROLLRATE_P": 0.2, "MC_PITCHRATE_P": 0.21}
+        assert pc.set_many(want) == pytest.approx(want, rel=1e-6)
+        assert all(peer.params[k] == pytest.approx(v, rel=1e-6) for k, v in want.items())
+        assert pc.resent > 0  # 25 % loss each way: some PARAM_SET or PARAM_VALUE was lost
+        assert pc.restore() == [] and peer.params["MC_ROLL_P"] == 6.5
+    finally:
+        link.close()
+        peer.stop()
+
+
+def test_mismatch_is_retried_and_a_stuck_value_fails(pair, monkeypatch):
+    peer, link = pair
+    real = peer._param_set
+    calls = {"n": 0}
+
+    def flaky(m):  # the first PARAM_SET is stored wrong, as a corrupted write would be
+        calls["n"] += 1
+        if calls["n"] == 1:
+            peer.params[m.param_id] = m.param_value + 1.0
+            return peer._param_value(m.param_id)
+        real(m)
+    monkeypatch.setattr(peer, "_param_set", flaky)
+    pc = ParamClient(link, timeout=0.3, retries=3)
+    assert pc.set("MC_YAW_P", 3.3) == pytest.approx(3.3) and pc.resent == 1
+
+    def stuck(m):
+        peer._param_value(m.param_id)  # answers, but never changes the value
+    monkeypatch.setattr(peer, "_param_set", stuck)
+    t0 = time.monotonic()
+    with pytest.raises(ParamError, match="MC_PITCH_P"):
+        pc.set("MC_PITCH_P", 9.0)
+    assert time.monotonic() - t0 < 3.0
+
+
+def test_unknown_parameter_fails_within_its_timeout(pair):
+    _, link = pair
+    pc = ParamClient(link, timeout=0.2, retries=2)
+    t0 = time.monotonic()
+    with pytest.raises(ParamError, match="NOT_A_PARAM"):
+        pc.set("NOT_A_PARAM", 1.0)
+    assert time.monotonic() - t0 < 2.0 and not pc.original
+
+
+def test_rate_limit(pair):
+    _, link = pair
+    pc = ParamClient(link, rate_hz=20.0)
+    pc.get("MC_ROLL_P")
+    t0 = time.monotonic()
+    pc.set_many({"MC_ROLL_P": 6.0, "MC_PITCH_P": 6.0, "MC_YAW_P": 2.0})  # 3 reads + 3 sets after the first read
+    assert time.monotonic() - t0 >= 5 * 0.05 - 0.01
+    pc.restore()
+
+
+def test_mapping_values_and_ranges():
+    S = torque_scale(SIH_QUADX)
+    assert S == pytest.approx([2 * math.sqrt(2) * 0.2 * 5.0] * 2 + [0.4])
+    kR, kW = np.array([4.0, 4.0, 2.0]), np.array([0.5, 0.5, 0.35])
+    att, clamped = mc_gains(kR, kW, SIH_QUADX, "attitude")
+    assert att["MC_ROLL_P"] == pytest.approx(8.0) and att["MC_PITCH_P"] == pytest.approx(8.0)
+    assert att["MC_YAW_P"] == 5.0 and att["MC_YAWRATE_P"] == 0.6  # 5.71 and 0.875, clamped to PX4's range
+    assert sorted(c.split()[0] for c in clamped) == ["MC_YAWRATE_P", "MC_YAW_P"]
+    assert att["MC_ROLLRATE_P"] == pytest.approx(0.5 / S[0]) and "MC_ROLLRATE_I" not in att
+    g = np.asarray(DEFAULT_GAINS)
+    rates, _ = mc_gains(g[6:9], g[9:12], SIH_QUADX, "rates")
+    assert rates["MC_ROLLRATE_I"] == rates["MC_ROLLRATE_D"] == 0.0 and "MC_ROLL_P" not in rates
+    assert rates["MC_ROLLRATE_P"] == pytest.approx(px4.PARAMS["MC_ROLLRATE_P"].clamp(g[9] / S[0]))
+    for name, v in {**att, **rates}.items():
+        spec = px4.PARAMS[name]
+        assert (spec.lo is None or v >= spec.lo) and (spec.hi is None or v <= spec.hi), name
+    assert thrust_to_normalised(SIH_QUADX.hover_thrust, SIH_QUADX) == pytest.approx(0.4905)
+    assert normalised_to_thrust(0.5, X500) == pytest.approx(2 * 8.55)
+    with pytest.raises(ValueError, match="k_Ω > 0"):
+        mc_gains([1, 1, 1], [0, 1, 1], SIH_QUADX)
+
+
+def test_mapped_px4_cascade_reproduces_the_geometric_torque():
+    """For a small attitude error and body rate, PX4's attitude P + rate P with the mapped
+    MC_* gains give (through the allocation scale S) Lee's τ = −k_R e_R − k_Ω Ω."""
+    kR, kW = np.array([4.0, 3.0, 0.8]), np.array([0.5, 0.45, 0.2])  # inside every PX4 range
+    values, clamped = mc_gains(kR, kW, SIH_QUADX, "attitude")
+    assert not clamped
+    params = {k: float(s.default) for k, s in px4.PARAMS.items()}
+    params.update(values)
+    params.update(dict.fromkeys(("MC_ROLLRATE_D", "MC_PITCHRATE_D", "MC_YAWRATE_D"), 0.0))
+    att, rate = AttitudeControl(params), RateControl(params)
+    phi = np.array([0.01, -0.02, 0.015])  # R = R_d exp(phi^): e_R = phi to first order
+    K = np.array([[0, -phi[2], phi[1]], [phi[2], 0, -phi[0]], [-phi[1], phi[0], 0]])
+    R = np.eye(3) + K + 0.5 * K @ K
+    W = np.array([0.05, -0.03, 0.02])
+    tau_px4 = torque_scale(SIH_QUADX) * rate.update(W, att.update(R, R_to_quat(np.eye(3))), 0.004, landed=True)
+    tau_lee = -kR * phi - kW * W
+    assert tau_px4 == pytest.approx(tau_lee, rel=0.03, abs=1e-4)
+
+
+def test_gain_streamer_follows_a_policy_and_skips_small_changes(pair):
+    peer, link = pair
+    pc = ParamClient(link, rate_hz=100.0)
+    gs = GainStreamer(pc, SIH_QUADX, "attitude", deadband=0.05).start()
+    want, _ = mc_gains([4.0, 4.0, 2.0], [0.5, 0.5, 0.35], SIH_QUADX, "attitude")
+    try:
+        gs.update([4.0, 4.0, 2.0], [0.5, 0.5, 0.35])
+        link.wait_for(lambda: gs.updates >= len(want), 3.0, "every mapped gain sent once")
+        assert all(abs(peer.params[k] - v) < 1e-5 for k, v in want.items())
+        n = gs.updates
+        gs.update([4.04, 4.0, 2.0], [0.5, 0.5, 0.35])  # 1 %: inside the deadband, nothing is sent
+        time.sleep(0.2)
+        assert gs.updates == n and not gs.errors
+    finally:
+        gs.stop()
+        pc.restore()
+    assert peer.params["MC_ROLL_P"] == 6.5
+
+
+def test_torque_equivalent_rates_reproduce_the_torque():
+    import torch
+    S = torque_scale(SIH_QUADX)
+    P = np.array([0.15, 0.15, 0.2])
+    u = torch.tensor([[9.0, 0.05, -0.1, 0.01]], dtype=torch.float64)
+    W_hat = np.array([0.3, -0.2, 0.1])
+    rates, thrust = rates_setpoint(u, W_hat, S * P, SIH_QUADX)
+    assert S * P * (rates - W_hat) == pytest.approx(u[0, 1:].numpy())  # PX4's rate P at Ω = Ω̂
+    assert thrust == pytest.approx(9.0 / 20.0)
