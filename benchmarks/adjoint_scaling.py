@@ -33,14 +33,17 @@ from metatune_torch.tasks import TaskDistribution
 log = logging.getLogger("adjoint_scaling")
 
 
-def grad_run(method, loop, gains0, inputs):
+def grad_run(method, loop, gains0, inputs, keep):
+    """Gradient of the mean loss over the tasks ``keep`` (the healthy ones: a diverged
+    task's adjoint gradient is zero by design, autograd's is not, so they are compared
+    on the tasks that flew)."""
     gains = gains0.clone().requires_grad_()
     with SavedTensorBytes() as mem:
         if method == "adjoint":
             loss = adjoint_loss(loop, gains, *inputs)[0]
         else:
             loss = autograd_loss(loop, gains, *inputs)
-    (g,) = torch.autograd.grad(loss.mean(), gains)
+    (g,) = torch.autograd.grad(torch.where(keep, loss, torch.zeros_like(loss)).mean(), gains)
     return g, mem.nbytes
 
 
@@ -67,16 +70,18 @@ def main(argv=None):
     loop = ClosedLoop.default()
     dist = TaskDistribution(duration=max(ns) * 0.005)
     full = dist.sample(B, seed=0, dtype=torch.float32)
-    rows, res = [], {}
+    rows, res, crashed = [], {}, 0
     log.info("B = %d tasks, float32, CPU, %d thread(s); gradient = loss + gradient wall time (s)\n", B, args.threads)
     for n in ns:
         inputs = (full.x0, full.xh0, full.ref[:, :n], full.dist[:, :n], full.noise[:, :n + 1])
         for label, J in (("fixed", 1), ("time-varying", max(1, n // 10))):
             gains0 = default_gains(B, J, torch.float32)
-            t_fwd, _ = timed(lambda: rollout(loop, gains0, *inputs))
-            t_adj, (g_adj, m_adj) = timed(lambda: grad_run("adjoint", loop, gains0, inputs))
+            t_fwd, ro = timed(lambda: rollout(loop, gains0, *inputs))
+            keep = ~ro.crashed
+            crashed += int(ro.crashed.sum())
+            t_adj, (g_adj, m_adj) = timed(lambda: grad_run("adjoint", loop, gains0, inputs, keep))
             if n <= args.skip_autograd_above:
-                t_ag, (g_ag, m_ag) = timed(lambda: grad_run("autograd", loop, gains0, inputs))
+                t_ag, (g_ag, m_ag) = timed(lambda: grad_run("autograd", loop, gains0, inputs, keep))
                 err = ((g_adj - g_ag).abs().max() / g_ag.abs().max()).item()
             else:
                 t_ag = m_ag = err = float("nan")
@@ -92,7 +97,7 @@ def main(argv=None):
     r = res[(ref_n, "fixed")]
     ad_over_fixed = res[(ref_n, "time-varying")]["adj"] / r["adj"]
     max_err = max(v["err"] for v in res.values() if not math.isnan(v["err"]))
-    log.info("\nratios at N = %d", ref_n)
+    log.info("\nratios at N = %d; %d task rollouts diverged (left out of the gradient comparison)", ref_n, crashed)
     print(f"slope_N={slope:.3f} adaptive_over_fixed={ad_over_fixed:.3f} speedup_vs_autograd={r['ag'] / r['adj']:.3f} "
           f"mem_ratio_vs_autograd={r['m_adj'] / r['m_ag']:.4f} max_rel_err_vs_autograd={max_err:.2e}")
 

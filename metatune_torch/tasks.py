@@ -25,6 +25,11 @@ from .vehicles import SIH_QUADX, VehicleParams
 
 KINDS = tuple(TRAJECTORY_KINDS) + ("min_snap",)
 
+# Curve size per kind relative to ``size``: a 2 m double-eight at 4 m/s asks for 67° of tilt
+# and 24 rad/s of body rate, past the SIH quad-X with its motor lag; 1.5× keeps the task
+# distribution's 4 m/s within what the vehicle can fly.
+SIZE_SCALE = {"double_eight": 1.5}
+
 
 @dataclass(frozen=True)
 class SensorNoise:
@@ -126,7 +131,8 @@ def make_tasks(kinds: Sequence[str], speeds, winds: Sequence[WindProfile], n_ste
         if kind == "min_snap":
             parts.append(_random_min_snap(speeds[idx], n_steps, dt, gen, min_snap_waypoints, size, altitude))
         else:
-            parts.append(sample_trajectory(kind, speeds[idx], dt, n_steps, size=size, altitude=altitude))
+            parts.append(sample_trajectory(kind, speeds[idx], dt, n_steps, size=size * SIZE_SCALE.get(kind, 1.0),
+                                           altitude=altitude))
     inv = torch.argsort(torch.as_tensor(order))
     traj = _cat_samples(parts)
     traj = TrajectorySamples(*(getattr(traj, n)[inv] for n in ("pos", "vel", "acc", "jerk", "snap", "yaw",
