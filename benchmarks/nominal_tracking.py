@@ -74,8 +74,8 @@ def main(argv=None):
         cells = [_cell(table[(k, v, w)]) for v in (2.0, 4.0) for w in (False, True)]
         lines.append(f"| {k} | " + " | ".join(cells) + " |")
     log.info("Position RMSE (m), default gains, %.0f s flights, sensor noise on, 50 ms motor lag; wind = "
-             "1.5 N + 0.03 N·m constant and two gusts of up to 1 N / 0.02 N·m; crash = diverged "
-             "(a double-eight at 4 m/s asks for 67° of tilt and 24 rad/s)\n", duration)
+             "1.5 N + 0.03 N·m constant and two gusts of up to 1 N / 0.02 N·m; crash = diverged; "
+             "sizes as the task sampler draws them (tasks.SIZE_SCALE)\n", duration)
     log.info("\n".join(lines))
     f_err, t_err, d_hat = eso_steady_state()
     log.info("\nESO steady state in hover (1 N, 0.05 N·m constant; mean over the last 3 s): "
