@@ -8,7 +8,7 @@ aerodynamic numbers are used by the higher-fidelity evaluation plant and the PX4
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 
 @dataclass(frozen=True)

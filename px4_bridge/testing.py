@@ -5,10 +5,25 @@ import logging
 import os
 import socket
 import time
+from contextlib import contextmanager
 
 import torch
 
 log = logging.getLogger(__name__)
+
+
+@contextmanager
+def linked(peer, port: int, timeout: float = 5.0):
+    """A connected ``MavLink`` to a started ``peer`` listening for it on ``port``; closes the
+    link and stops the peer on exit, whatever happened inside."""
+    from .link import MavLink
+    link = MavLink(f"udpin:127.0.0.1:{port}")
+    try:
+        link.connect(timeout)
+        yield link
+    finally:
+        link.close()
+        peer.stop()
 
 
 def free_udp_port() -> int:

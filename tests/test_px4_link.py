@@ -16,7 +16,7 @@ from px4_bridge.convert import LocalProjection, R_from_yaw, R_to_quat, quat_to_R
 from px4_bridge.link import M, CommandFailed, LinkTimeout, MavLink, SetpointStreamer
 from px4_bridge.peer import Px4Peer
 from px4_bridge.telemetry import MAV_FRAME_BODY_FRD, from_odometry
-from px4_bridge.testing import free_udp_port
+from px4_bridge.testing import free_udp_port, linked
 
 
 @pytest.fixture
@@ -25,13 +25,8 @@ def peer_and_link():
     # boot_delay: the link is listening before the first HEARTBEAT goes out (else it waits 1 s for the next)
     peer = Px4Peer(port, 0, start_position=(1.0, -2.0, 0.0), start_yaw=0.7, seed=3, boot_delay=0.2,
                    params={"COM_DISARM_LAND": 0.5}).start()
-    link = MavLink(f"udpin:127.0.0.1:{port}")
-    try:
-        link.connect(5.0)
+    with linked(peer, port) as link:
         yield peer, link
-    finally:
-        link.close()
-        peer.stop()
 
 
 def _bridge_threads():

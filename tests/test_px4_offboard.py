@@ -24,11 +24,10 @@ from metatune_torch.vehicles import SIH_QUADX
 from px4_bridge import leadin, px4
 from px4_bridge.backend import PX4Backend
 from px4_bridge.convert import yaw_from_R
-from px4_bridge.link import MavLink
 from px4_bridge.offboard import Diverged, OffboardConfig, OffboardLoop, OffboardSession, TelemetryLost
 from px4_bridge.params import ParamClient
 from px4_bridge.peer import Px4Peer
-from px4_bridge.testing import calibrated_time_scale, free_udp_port
+from px4_bridge.testing import calibrated_time_scale, free_udp_port, linked
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAST = {"COM_DISARM_LAND": 0.3, "MPC_LAND_SPEED": 1.5}  # quicker touchdown and disarm for tests
@@ -42,13 +41,8 @@ def _artefact(dt=0.01):
 def pair():
     port = free_udp_port()
     peer = Px4Peer(port, 0, boot_delay=0.2, rate_hz=125.0, params=FAST).start()
-    link = MavLink(f"udpin:127.0.0.1:{port}")
-    try:
-        link.connect(5.0)
+    with linked(peer, port) as link:
         yield peer, link
-    finally:
-        link.close()
-        peer.stop()
 
 
 def _session(link, **cfg):
