@@ -92,7 +92,7 @@ class PX4Backend:
             raise ValueError(f"tasks.dt ({tasks.dt} s) must equal the artefact's control period artefact.dt "
                              f"({artefact.dt} s)")
         tasks = tasks.to(dtype=torch.float64, device="cpu")
-        B, N, dt = tasks.batch, tasks.n_steps, tasks.dt
+        B, dt = tasks.batch, tasks.dt
         wind = bool(tasks.dist.abs().max() > 0)
         if wind:
             log.warning("px4: the tasks' wind cannot be applied on PX4 (SIH has no wind); flown in calm air")

@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from conftest import make_inputs
-from metatune_torch.adjoint import _AdjointRollout, adjoint_loss
-from metatune_torch.closed_loop import ClosedLoop, CrashCriteria
+from metatune_torch.adjoint import adjoint_loss
+from metatune_torch.closed_loop import ClosedLoop
 from metatune_torch.dynamics import QuadrotorDynamics
 from metatune_torch.gains import default_gains
 from metatune_torch.rollout import autograd_loss

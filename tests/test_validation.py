@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import pytest
-import torch
 
 from conftest import make_inputs
 from metatune_torch.adjoint import adjoint_loss
