@@ -118,9 +118,12 @@ def test_divergence_commands_hold(pair):
 def test_ctrl_c_lands_and_restores(pair):
     peer, link = pair
     # attitude setpoints (type_mask 7) here; the circle below flies rates (128)
-    backend = PX4Backend(url=link.url, settle_s=0.3, prestream_s=0.2, param_rate_hz=100.0, mode="attitude")
+    # the late-tick failsafe is switched off here (max_late_fraction > 1): on a loaded machine
+    # it could end the flight before the Ctrl-C arrives, and that path has its own test
+    backend = PX4Backend(url=link.url, settle_s=0.3, prestream_s=0.2, param_rate_hz=100.0, mode="attitude",
+                         max_late_fraction=2.0)
     backend.link = link  # reuse the fixture's connection
-    tasks = make_tasks(["circle_2d"], [1.0], [WindProfile()], 300, dt=0.01, altitude=1.0)
+    tasks = make_tasks(["circle_2d"], [1.0], [WindProfile()], 600, dt=0.01, altitude=1.0)
 
     def ctrl_c_once_airborne():  # as a user would: in flight, in OFFBOARD
         t_end = time.monotonic() + 15.0
