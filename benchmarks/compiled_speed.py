@@ -214,6 +214,7 @@ def main():
         X, XH = torch.cat((x0[:, None], xn), 1), torch.cat((xh0[:, None], xhn), 1)
         vjp_args = (X[:, :N], XH[:, :N], u, yn, X[:, 1:], ref, dist, noise[:, 1:], G, x0.new_full((B,), 1.0 / N),
                     x0.new_zeros(B, L.X_DIM), x0.new_zeros(B, L.XH_DIM))
+        comp.steps_vjp(*vjp_args)
         w, c, _ = timed(lambda: comp.steps_vjp(*vjp_args), R)
         print(f"{'compiled steps_vjp (per step)':24s} {fmt(w, c, N, 'us')}")
 
