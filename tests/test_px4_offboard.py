@@ -4,7 +4,6 @@ OFFBOARD entry order, the peer's offboard-loss failsafe, the bridge's safety exi
 closed-loop circle flown through PX4Backend with a position RMSE bound."""
 from __future__ import annotations
 
-import _thread
 import os
 import subprocess
 import sys
@@ -115,10 +114,7 @@ def test_divergence_commands_hold(pair):
     link.disarm()
 
 
-@pytest.mark.skipif(os.environ.get("CI") == "true",
-                    reason="flaky in the full suite on CI (fly() returned before the simulated Ctrl-C, twice); "
-                           "passes alone and under load; under investigation, see the issue note")
-def test_ctrl_c_lands_and_restores(pair):
+def test_ctrl_c_lands_and_restores(pair, monkeypatch):
     peer, link = pair
     # attitude setpoints (type_mask 7) here; the circle below flies rates (128)
     # the late-tick failsafe is switched off here (max_late_fraction > 1): on a loaded machine
@@ -128,15 +124,25 @@ def test_ctrl_c_lands_and_restores(pair):
     backend.link = link  # reuse the fixture's connection
     tasks = make_tasks(["circle_2d"], [1.0], [WindProfile()], 600, dt=0.01, altitude=1.0)
 
-    def ctrl_c_once_airborne():  # as a user would: in flight, in OFFBOARD
-        t_end = time.monotonic() + 15.0
-        while time.monotonic() < t_end:
-            if peer.mode_name == "OFFBOARD" and peer.armed and peer.plant.state[2] < -0.3:
-                return _thread.interrupt_main()
-            time.sleep(0.01)
-    threading.Thread(target=ctrl_c_once_airborne, daemon=True).start()
+    # Ctrl-C as the interpreter delivers it: a KeyboardInterrupt raised in the main thread, in
+    # flight and in OFFBOARD. It is raised from the control tick rather than by
+    # ``_thread.interrupt_main`` from a watcher thread: that only sets a flag, raised at whatever
+    # the main thread runs next, and in two full suites fly() never saw it (it can land in a
+    # finaliser, where Python prints and drops it; not pinned down). Raising it in the tick is
+    # deterministic and exercises the same handler in fly().
+    tick, fired = OffboardLoop._tick, []
+
+    def tick_then_ctrl_c(self, *a, **kw):
+        out = tick(self, *a, **kw)
+        if not fired and peer.mode_name == "OFFBOARD" and peer.armed and peer.plant.state[2] < -0.3:
+            fired.append(time.monotonic())
+            raise KeyboardInterrupt
+        return out
+
+    monkeypatch.setattr(OffboardLoop, "_tick", tick_then_ctrl_c)
     with pytest.raises(KeyboardInterrupt):
         backend.fly(_artefact(), tasks)
+    assert fired
     assert peer.mode_name == "AUTO.LAND" and peer.armed and peer.plant.state[2] < -0.2
     assert peer.type_masks.get(px4.TYPE_MASK_ATTITUDE, 0) > 50 and px4.TYPE_MASK_RATES not in peer.type_masks
     assert all(peer.params[k] == pytest.approx(px4.PARAMS[k].default) for k in ("MC_ROLLRATE_P", "MC_YAWRATE_I"))
