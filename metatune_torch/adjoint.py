@@ -53,7 +53,6 @@ class _AdjointRollout(torch.autograd.Function):
         loop, source = ctx.loop, ctx.source
         # (loop, source, crash, path, x0, xh0, ref, dist, noise, task_features, gains, *params), minus the path
         need = ctx.needs_input_grad[:3] + ctx.needs_input_grad[4:]
-        step_vjp = make_engine(loop, ctx.path).step_vjp
         B, N = u.shape[:2]
         J = gains.shape[1]
         jidx = source.index(N, u.device) if source is not None else schedule_index(N, J, u.device)
@@ -65,30 +64,15 @@ class _AdjointRollout(torch.autograd.Function):
             x, xh, u, y = keep(x), keep(xh), keep(u), keep(y)
             gains = torch.where(crashed[:, None, None], gains[:, :1].expand_as(gains), gains)
 
+        # the whole backward recursion, λ_N = 0 down to step 0, in one sweep of the engine
+        lam_x, lam_xh, g_theta, g_ref, g_dist, g_noise_next = make_engine(loop, ctx.path).steps_vjp(
+            x[:, :N], xh[:, :N], u, y[:, 1:], x[:, 1:], ref, dist, noise[:, 1:], gains[:, jidx], w,
+            x.new_zeros(B, L.X_DIM), x.new_zeros(B, L.XH_DIM))
+        g_noise = torch.cat((torch.zeros_like(noise[:, :1]), g_noise_next), 1) if need[7] else None
         want_gains = need[9] or any(need[10:])
-        g_theta = x.new_zeros(B, N, L.GAIN_DIM) if want_gains else None
-        g_ref = torch.zeros_like(ref) if need[5] else None
-        g_dist = torch.zeros_like(dist) if need[6] else None
-        g_noise = torch.zeros_like(noise) if need[7] else None
-
-        lam_x = x.new_zeros(B, L.X_DIM)
-        lam_xh = x.new_zeros(B, L.XH_DIM)
-        jl = jidx.tolist()
-        for k in range(N - 1, -1, -1):
-            lam_x, lam_xh, gth, gr, gd, gn = step_vjp(
-                x[:, k], xh[:, k], u[:, k], y[:, k + 1], x[:, k + 1], ref[:, k], dist[:, k], noise[:, k + 1],
-                gains[:, jl[k]], w, lam_x, lam_xh)
-            if g_theta is not None:
-                g_theta[:, k] = gth
-            if g_ref is not None:
-                g_ref[:, k] = gr
-            if g_dist is not None:
-                g_dist[:, k] = gd
-            if g_noise is not None:
-                g_noise[:, k + 1] = gn
 
         g_gains = None
-        if g_theta is not None:
+        if want_gains:
             g_gains = x.new_zeros(B, J, L.GAIN_DIM).index_add_(1, jidx, g_theta)
         g_params = (None,) * ctx.n_params
         if source is not None and any(need[10:]):
@@ -101,7 +85,8 @@ class _AdjointRollout(torch.autograd.Function):
             g_params = tuple(torch.zeros_like(p) if g is None else g for p, g in zip(params, grads))
         g_x0 = lam_x if need[3] else None
         g_xh0 = lam_xh if need[4] else None
-        return (None, None, None, None, g_x0, g_xh0, g_ref, g_dist, g_noise, None,
+        return (None, None, None, None, g_x0, g_xh0, g_ref if need[5] else None, g_dist if need[6] else None,
+                g_noise, None,
                 g_gains if need[9] else None, *g_params)
 
 

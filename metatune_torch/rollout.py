@@ -42,31 +42,35 @@ def simulate(loop: ClosedLoop, gains: Union[torch.Tensor, PolicyGains], x0, xh0,
     """Roll the loop out; gradients flow where the caller's grad mode lets them.
     ``path`` picks the step engine (``engines.PATHS``)."""
     B, N = validate_inputs(x0, xh0, ref, dist, noise, task_features)
-    step = make_engine(loop, path).step
+    steps = make_engine(loop, path).steps
     policy = gains if isinstance(gains, PolicyGains) else None
     if policy is None:
         validate_schedule(gains, B, N)
-        jidx = schedule_index(N, gains.shape[1]).tolist()
+        chunk = N  # the whole schedule in one sweep
     else:
-        jidx = policy.index(N).tolist()
+        chunk = policy.period_steps  # one sweep per policy update
     x, xh = x0, xh0
-    y = loop.measurement.step(x0, noise[:, 0])
-    xs, xhs, ys, us, ells, thetas, feats = [x0], [xh0], [y], [], [], [], []
-    for k in range(N):
+    y = y0 = loop.measurement.step(x0, noise[:, 0])
+    outs, thetas, feats = [], [], []
+    for k0 in range(0, N, chunk):
+        k1 = min(k0 + chunk, N)
         if policy is None:
-            theta = gains[:, jidx[k]]
-        elif k % policy.period_steps == 0:
-            tk = None if task_features is None else task_features[:, k]
-            f = policy.features(k * loop.dt, y.detach(), xh.detach(), ref[:, k], tk).detach()
+            G = gains[:, schedule_index(N, gains.shape[1], gains.device)]
+        else:
+            tk = None if task_features is None else task_features[:, k0]
+            f = policy.features(k0 * loop.dt, y.detach(), xh.detach(), ref[:, k0], tk).detach()
             theta = policy.policy(f)
             feats.append(f)
             thetas.append(theta)
-        u, ell, x, y, xh = step(x, xh, ref[:, k], dist[:, k], noise[:, k + 1], theta)
-        xs.append(x), xhs.append(xh), ys.append(y), us.append(u), ells.append(ell)
-    X = torch.stack(xs, 1)
-    ell = torch.stack(ells, 1)
+            G = theta[:, None].expand(B, k1 - k0, theta.shape[-1])
+        out = steps(x, xh, ref[:, k0:k1], dist[:, k0:k1], noise[:, k0 + 1:k1 + 1], G)
+        outs.append(out)
+        x, y, xh = out[2][:, -1], out[3][:, -1], out[4][:, -1]
+    U, ell, Xn, Yn, XHn = (torch.cat(s, 1) for s in zip(*outs))
+    X = torch.cat((x0[:, None], Xn), 1)
     crashed, first = crash.summarise(X.detach(), ref)
-    return Rollout(x=X, xh=torch.stack(xhs, 1), u=torch.stack(us, 1), y=torch.stack(ys, 1), ell=ell,
+    return Rollout(x=X, xh=torch.cat((xh0[:, None], XHn), 1), u=U,
+                   y=torch.cat((y0[:, None], Yn), 1), ell=ell,
                    loss=ell.mean(1), gains=gains if policy is None else torch.stack(thetas, 1),
                    features=None if policy is None else torch.stack(feats, 1), crashed=crashed, crash_step=first)
 
