@@ -10,15 +10,18 @@ It also records the memory each method keeps for its backward pass (saved tensor
 
 Compile time is measured apart, before any timing: the first forward and the first
 loss + gradient of the compiled path on a fresh inductor cache (``--cache-dir`` to reuse
-one), minus a second, steady call. One graph per direction serves every N (the time dim is
-dynamic), so later calls do not compile. Then task-steps per second at a big batch
+one), minus a second, steady call, in wall seconds. The compiled engine compiles one
+graph per step function and batch size, which serves every N, so later calls do not
+compile. Then task-steps per second at a big batch
 (``--big-batch``, default 1024, N = 200) for every path.
 
-It prints Markdown tables and ends with one line (on one line)::
+Times are this process's CPU seconds, wall seconds in brackets: on a shared VM the
+hypervisor steals CPU time at varying rates (40 % was seen here), which CPU time leaves
+out, so the ratios use it. It prints Markdown tables and ends with one line::
 
     slope_N=<log-log slope of the best path's adjoint time vs N> adaptive_over_fixed=<its
     time ratio at N=2000> speedup_vs_autograd=<autograd time / best path's time at N=2000>
-    best_path=<name> forward_s=<its forward time at N=2000> compile_s=<cold compile, s>
+    speedup_wall=<the same in wall time> best_path=<name> forward_s=<its forward time at N=2000> compile_s=<cold compile, s>
     mem_ratio_vs_autograd=<adjoint / autograd saved bytes at N=2000>
     max_rel_err_vs_autograd=<x> task_steps_per_s_B1024=<best path, loss + gradient>
 
@@ -38,6 +41,9 @@ def parse(argv=None):
     ap.add_argument("--horizons", type=int, nargs="+", default=None, help="horizons N to run")
     ap.add_argument("--paths", nargs="+", default=["eager", "compiled"], help="step engines to time")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="runs per timing of the non-eager paths, median taken (eager and autograd run once: "
+                         "tens of seconds each)")
     ap.add_argument("--big-batch", type=int, default=1024, help="B of the throughput table (0 skips it)")
     ap.add_argument("--skip-autograd-above", type=int, default=100000,
                     help="skip plain autograd for N above this (memory)")
@@ -54,10 +60,12 @@ if ARGS is not None:  # before torch is imported, so the compile time is a cold 
 
 import logging  # noqa: E402
 import math  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
 
 import torch  # noqa: E402
 
-from _common import SavedTensorBytes, setup, timed  # noqa: E402
+from _common import SavedTensorBytes, setup  # noqa: E402
 from metatune_torch.adjoint import adjoint_loss  # noqa: E402
 from metatune_torch.closed_loop import ClosedLoop  # noqa: E402
 from metatune_torch.gains import default_gains  # noqa: E402
@@ -82,6 +90,20 @@ def grad_run(method, loop, gains0, inputs, keep):
     return g, mem.nbytes
 
 
+def timed(fn):
+    """``(cpu, wall, result)`` of one ``fn()``: this process's CPU seconds (the figure the
+    ratios use: it leaves out time a shared VM's hypervisor steals) and wall seconds."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    out = fn()
+    return time.process_time() - c0, time.perf_counter() - w0, out
+
+
+def median_of(repeats, fn):
+    """``timed`` ``repeats`` times: median CPU and wall seconds, and the last result."""
+    runs = [timed(fn) for _ in range(repeats)]
+    return statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs), runs[-1][2]
+
+
 def fit_slope(ns, ts):
     x = [math.log(n) for n in ns]
     y = [math.log(t) for t in ts]
@@ -98,8 +120,8 @@ def compile_time(loop, path, B, n):
     out = {}
     for what, fn in (("forward", lambda: rollout(loop, gains0, *tb.inputs(), path=path)),
                      ("backward", lambda: grad_run(path, loop, gains0, tb.inputs(), keep))):
-        first, _ = timed(fn)
-        steady, _ = timed(fn)
+        _, first, _ = timed(fn)  # wall: compiling runs gcc in child processes
+        _, steady, _ = timed(fn)
         out[what] = first - steady
     return out
 
@@ -112,8 +134,8 @@ def throughput(loop, paths, B, n=200):
     rows = {}
     for path in paths:
         grad_run(path, loop, gains0, tb.inputs(), keep)  # warm-up (a new batch size compiles once)
-        t_fwd, _ = timed(lambda: rollout(loop, gains0, *tb.inputs(), path=path), 2)
-        t_grad, _ = timed(lambda: grad_run(path, loop, gains0, tb.inputs(), keep), 2)
+        t_fwd = min(timed(lambda: rollout(loop, gains0, *tb.inputs(), path=path))[0] for _ in range(2))
+        t_grad = min(timed(lambda: grad_run(path, loop, gains0, tb.inputs(), keep))[0] for _ in range(2))
         rows[path] = (B * n / t_fwd, B * n / t_grad)
     return rows
 
@@ -142,19 +164,20 @@ def main(args):
             r = res[(n, label)] = {}
             for p in paths:
                 if p == "eager" and n > args.skip_eager_above:
-                    r[p] = dict(fwd=NAN, adj=NAN, mem=NAN, err=NAN)
+                    r[p] = dict(fwd=NAN, adj=NAN, fwd_wall=NAN, adj_wall=NAN, mem=NAN, err=NAN)
                     continue
-                t_fwd, ro = timed(lambda: rollout(loop, gains0, *inputs, path=p))
+                reps = 1 if p == "eager" else args.repeats
+                t_fwd, w_fwd, ro = median_of(reps, lambda: rollout(loop, gains0, *inputs, path=p))
                 if keep is None:
                     keep = ~ro.crashed
                     crashed += int(ro.crashed.sum())
-                t_adj, (g, m) = timed(lambda: grad_run(p, loop, gains0, inputs, keep))
-                r[p] = dict(fwd=t_fwd, adj=t_adj, mem=m, g=g)
+                t_adj, w_adj, (g, m) = median_of(reps, lambda: grad_run(p, loop, gains0, inputs, keep))
+                r[p] = dict(fwd=t_fwd, adj=t_adj, fwd_wall=w_fwd, adj_wall=w_adj, mem=m, g=g)
             if n <= args.skip_autograd_above:
-                t_ag, (g_ag, m_ag) = timed(lambda: grad_run("autograd", loop, gains0, inputs, keep))
+                t_ag, w_ag, (g_ag, m_ag) = timed(lambda: grad_run("autograd", loop, gains0, inputs, keep))
             else:
-                t_ag, g_ag, m_ag = NAN, None, NAN
-            r["autograd"] = dict(adj=t_ag, mem=m_ag)
+                t_ag, w_ag, g_ag, m_ag = NAN, NAN, None, NAN
+            r["autograd"] = dict(adj=t_ag, adj_wall=w_ag, mem=m_ag)
             for p in paths:
                 g = r[p].pop("g", None)
                 r[p]["err"] = NAN if g is None or g_ag is None else ((g - g_ag).abs().max() / g_ag.abs().max()).item()
@@ -162,14 +185,16 @@ def main(args):
                      ", ".join(f"{p} forward {r[p]['fwd']:.3f} s adjoint {r[p]['adj']:.3f} s" for p in paths), t_ag)
 
     head = " | ".join(f"{p} forward | {p} adjoint" for p in paths)
-    log.info("\n## loss + gradient and forward-only time [s], B = %d\n", B)
+    log.info("\n## loss + gradient and forward-only time, B = %d: CPU seconds (wall seconds)\n", B)
     log.info("| N | gains | J | %s | autograd | %s |", head, " | ".join(f"speed-up {p}" for p in paths))
     log.info("|---|---|---|%s", "---|" * (3 * len(paths) + 1))
     for (n, label), r in res.items():
         J = 1 if label == "fixed" else max(1, n // 10)
-        cells = " | ".join(f"{r[p]['fwd']:.3f} | {r[p]['adj']:.3f}" for p in paths)
+        cells = " | ".join(f"{r[p]['fwd']:.3f} ({r[p]['fwd_wall']:.3f}) | {r[p]['adj']:.3f} ({r[p]['adj_wall']:.3f})"
+                           for p in paths)
         ups = " | ".join(f"{r['autograd']['adj'] / r[p]['adj']:.2f}" for p in paths)
-        log.info("| %d | %s | %d | %s | %.3f | %s |", n, label, J, cells, r["autograd"]["adj"], ups)
+        log.info("| %d | %s | %d | %s | %.3f (%.3f) | %s |", n, label, J, cells, r["autograd"]["adj"],
+                 r["autograd"]["adj_wall"], ups)
     log.info("\n## memory kept for the backward pass [MiB] and relative gradient error vs autograd\n")
     log.info("| N | gains | %s | autograd | mem ratio | %s |", " | ".join(f"{p} mem" for p in paths),
              " | ".join(f"{p} rel. err" for p in paths))
@@ -182,7 +207,7 @@ def main(args):
 
     tp = throughput(loop, paths, args.big_batch) if args.big_batch > 0 else {}
     if tp:
-        log.info("\n## throughput at B = %d (N = 200): task-steps per second\n", args.big_batch)
+        log.info("\n## throughput at B = %d (N = 200): task-steps per CPU second\n", args.big_batch)
         log.info("| path | forward | loss + gradient |\n|---|---|---|")
         for p, (f, g) in tp.items():
             log.info("| %s | %.3e | %.3e |", p, f, g)
@@ -195,7 +220,8 @@ def main(args):
     log.info("\nratios at N = %d, best path %s; %d task rollouts diverged (left out of the gradient comparison)",
              ref_n, best, crashed)
     print(f"slope_N={slope:.3f} adaptive_over_fixed={ad_over_fixed:.3f} "
-          f"speedup_vs_autograd={at_ref['autograd']['adj'] / at_ref[best]['adj']:.3f} best_path={best} "
+          f"speedup_vs_autograd={at_ref['autograd']['adj'] / at_ref[best]['adj']:.3f} "
+          f"speedup_wall={at_ref['autograd']['adj_wall'] / at_ref[best]['adj_wall']:.3f} best_path={best} "
           f"forward_s={at_ref[best]['fwd']:.3f} compile_s={sum(compiled.get(best, {}).values()):.1f} "
           f"mem_ratio_vs_autograd={at_ref[best]['mem'] / at_ref['autograd']['mem']:.4f} "
           f"max_rel_err_vs_autograd={max(errs) if errs else NAN:.2e} "

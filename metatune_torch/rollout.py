@@ -66,7 +66,7 @@ def simulate(loop: ClosedLoop, gains: Union[torch.Tensor, PolicyGains], x0, xh0,
         out = steps(x, xh, ref[:, k0:k1], dist[:, k0:k1], noise[:, k0 + 1:k1 + 1], G)
         outs.append(out)
         x, y, xh = out[2][:, -1], out[3][:, -1], out[4][:, -1]
-    U, ell, Xn, Yn, XHn = (torch.cat(s, 1) for s in zip(*outs))
+    U, ell, Xn, Yn, XHn = (s[0] if len(s) == 1 else torch.cat(s, 1) for s in zip(*outs))
     X = torch.cat((x0[:, None], Xn), 1)
     crashed, first = crash.summarise(X.detach(), ref)
     return Rollout(x=X, xh=torch.cat((xh0[:, None], XHn), 1), u=U,

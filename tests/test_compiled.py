@@ -1,8 +1,11 @@
 """The compiled engine gives the eager engine's numbers (float64, small shapes).
 
-Compiling the four graphs (step, step_vjp, steps, steps_vjp) takes minutes on a cold
-inductor cache and ~30 s warm, so those tests run only with ``METATUNE_TEST_COMPILED=1``;
-the checks that need no compilation always run.
+``test_adjoint_loss_compiled_equals_eager_and_autograd`` always runs: the path that
+``adjoint_loss(..., path="compiled")`` and ``rollout(..., path="compiled")`` take (one
+forward sweep graph and one adjoint sweep graph, about two minutes cold on two cores,
+seconds on a warm inductor cache), checked against the eager adjoint and plain autograd.
+The others compile more graphs (single steps, the policy's chunked sweeps) and run with
+``METATUNE_TEST_COMPILED=1``; the checks that need no compilation always run.
 """
 from __future__ import annotations
 
@@ -16,8 +19,10 @@ from metatune_torch import layout as L
 from metatune_torch.adjoint import adjoint_loss
 from metatune_torch.closed_loop import ClosedLoop, closed_loop_step, closed_loop_step_vjp
 from metatune_torch.engines import make_engine
+from metatune_torch.gain_sources import PolicyGains
 from metatune_torch.gains import default_gains
-from metatune_torch.rollout import rollout
+from metatune_torch.policy import GainPolicy, metatune_features
+from metatune_torch.rollout import autograd_loss, rollout
 
 needs_compile = pytest.mark.skipif(os.environ.get("METATUNE_TEST_COMPILED") != "1",
                                    reason="compiles inductor graphs (minutes cold); set METATUNE_TEST_COMPILED=1")
@@ -73,6 +78,9 @@ def test_refuses_autograd_graphs(engine, traj):
     x = x0.clone().requires_grad_()
     with pytest.raises(RuntimeError, match="path='eager'"):
         engine.step(x, xh0, ref[:, 0], dist[:, 0], noise[:, 1], traj["G"][:, 0])
+    G = traj["G"].clone().requires_grad_()
+    with pytest.raises(RuntimeError, match="path='eager'"):
+        engine.steps(x0, xh0, ref, dist, noise[:, 1:], G)
 
 
 def test_missing_compiler_names_the_eager_path(monkeypatch):
@@ -120,14 +128,51 @@ def test_steps_vjp_matches_eager_sweep(loop, engine, traj):
     assert_close(out, expected, "steps_vjp")
 
 
-@needs_compile
-def test_adjoint_loss_compiled_equals_eager(loop, traj):
+def test_adjoint_loss_compiled_equals_eager_and_autograd(loop, traj):
     x0, xh0, ref, dist, noise = traj["inputs"]
     results = {}
-    for path in ("eager", "compiled"):
+    for path in ("eager", "compiled", "autograd"):
         gains = traj["gains"].clone().requires_grad_()
         r = ref.clone().requires_grad_()
-        loss, _ = adjoint_loss(loop, gains, x0, xh0, r, dist, noise, path=path)
-        g_gains, g_ref = torch.autograd.grad(loss.sum(), (gains, r))
-        results[path] = (loss.detach(), g_gains, g_ref)
-    assert_close(results["compiled"], results["eager"], "adjoint_loss")
+        n = noise.clone().requires_grad_()
+        if path == "autograd":
+            loss = autograd_loss(loop, gains, x0, xh0, r, dist, n)
+        else:
+            loss, ro = adjoint_loss(loop, gains, x0, xh0, r, dist, n, path=path)
+            assert not ro.crashed.any()
+        results[path] = (loss.detach(), *torch.autograd.grad(loss.sum(), (gains, r, n)))
+    assert_close(results["compiled"], results["eager"], "adjoint_loss compiled vs eager")
+    for a, e in zip(results["compiled"], results["autograd"]):
+        assert ((a - e).abs().max() / e.abs().max()).item() < 1e-9
+
+
+@needs_compile
+def test_policy_chunks_compiled_equal_eager(loop):
+    """A policy updated every 3 steps over 7 steps: sweeps of 3, 3 and 1 steps (the last
+    one padded to two inside the engine), then one adjoint sweep over all 7."""
+    x0, xh0, ref, dist, noise = make_inputs(B=B, N=7)
+    torch.manual_seed(0)
+    src = PolicyGains(GainPolicy(init_scale=0.05).double(), metatune_features, period_steps=3)
+    results = {}
+    for path in ("eager", "compiled"):
+        loss, ro = adjoint_loss(loop, src, x0, xh0, ref, dist, noise, path=path)
+        results[path] = (loss.detach(), ro.x, ro.gains, *torch.autograd.grad(loss.sum(), src.params()))
+    assert_close(results["compiled"], results["eager"], "policy path compiled vs eager")
+
+
+def test_loop_fingerprint_sees_configuration_changes():
+    """The compiled graphs bake the loop's constants in; the fingerprint in their cache key
+    must change with any of them and stay put otherwise."""
+    from dataclasses import replace
+
+    from metatune_torch.compiled import _fingerprint
+    from metatune_torch.vehicles import SIH_QUADX
+
+    base = _fingerprint(ClosedLoop.default())
+    assert base == _fingerprint(ClosedLoop.default())
+    assert base != _fingerprint(ClosedLoop.default(vehicle=replace(SIH_QUADX, mass=SIH_QUADX.mass * 1.1)))
+    assert base != _fingerprint(ClosedLoop.default(dt=0.01))
+    assert base != _fingerprint(ClosedLoop.default(motor_lag=False))
+    loop = ClosedLoop.default()
+    loop.controller.m = loop.controller.m + 0.1  # an edit after construction counts too
+    assert base != _fingerprint(loop)
