@@ -31,7 +31,7 @@ from . import layout as L
 from .closed_loop import ClosedLoop, CrashCriteria, Rollout
 from .engines import make_engine
 from .gain_sources import PolicyGains, schedule_index
-from .rollout import simulate
+from .rollout import simulate, time_major_take
 
 
 class _AdjointRollout(torch.autograd.Function):
@@ -66,7 +66,7 @@ class _AdjointRollout(torch.autograd.Function):
 
         # the whole backward recursion, λ_N = 0 down to step 0, in one sweep of the engine
         lam_x, lam_xh, g_theta, g_ref, g_dist, g_noise_next = make_engine(loop, ctx.path).steps_vjp(
-            x[:, :N], xh[:, :N], u, y[:, 1:], x[:, 1:], ref, dist, noise[:, 1:], gains[:, jidx], w,
+            x[:, :N], xh[:, :N], u, y[:, 1:], x[:, 1:], ref, dist, noise[:, 1:], time_major_take(gains, jidx), w,
             x.new_zeros(B, L.X_DIM), x.new_zeros(B, L.XH_DIM))
         g_noise = torch.cat((torch.zeros_like(noise[:, :1]), g_noise_next), 1) if need[7] else None
         want_gains = need[9] or any(need[10:])

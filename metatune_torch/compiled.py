@@ -204,7 +204,7 @@ class CompiledEngine:
                 out = run(x, xh, rk, dk, nk, gk)
                 x, xh = out[2], out[4]
                 outs.append(out)
-            return tuple(torch.stack(s, 1) for s in zip(*outs))
+            return _batch_first(outs)
 
     def steps_vjp(self, x, xh, u, y_next, x_next, r, d, n_next, gains, w, lam_x, lam_xh):
         _refuse_graphs((x, xh, u, y_next, x_next, r, d, n_next, gains, w, lam_x, lam_xh))
@@ -217,10 +217,18 @@ class CompiledEngine:
                 lam_x, lam_xh, *g = run(*args, w, lam_x, lam_xh)
                 grads.append(g)
             grads.reverse()
-            return (lam_x, lam_xh, *(torch.stack(g, 1) for g in zip(*grads)))
+            return (lam_x, lam_xh, *_batch_first(grads))
 
 
 def _time_major(*series):
-    """``(B, K, n) ->`` K contiguous ``(B, n)`` views per series (one copy to time-major
-    and one ``unbind``), which the compiled graphs take without a further copy."""
+    """``(B, K, n) ->`` K contiguous ``(B, n)`` views per series, which the compiled graphs
+    take without a further copy. A series stored time-major (a transposed view, as the
+    sweeps return them) is not copied at all."""
     return tuple(t.detach().transpose(0, 1).contiguous().unbind(0) for t in series)
+
+
+def _batch_first(per_step):
+    """Per-step output tuples -> one ``(B, K, n)`` tensor per output, stored time-major
+    (a transposed view of a ``(K, B, n)`` stack): the adjoint sweep reads it back per step
+    without a copy, and one stack per output is all the copying done."""
+    return tuple(torch.stack(s, 0).transpose(0, 1) for s in zip(*per_step))

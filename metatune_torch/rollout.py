@@ -55,7 +55,7 @@ def simulate(loop: ClosedLoop, gains: Union[torch.Tensor, PolicyGains], x0, xh0,
     for k0 in range(0, N, chunk):
         k1 = min(k0 + chunk, N)
         if policy is None:
-            G = gains[:, schedule_index(N, gains.shape[1], gains.device)]
+            G = time_major_take(gains, schedule_index(N, gains.shape[1], gains.device))
         else:
             tk = None if task_features is None else task_features[:, k0]
             f = policy.features(k0 * loop.dt, y.detach(), xh.detach(), ref[:, k0], tk).detach()
@@ -66,13 +66,26 @@ def simulate(loop: ClosedLoop, gains: Union[torch.Tensor, PolicyGains], x0, xh0,
         out = steps(x, xh, ref[:, k0:k1], dist[:, k0:k1], noise[:, k0 + 1:k1 + 1], G)
         outs.append(out)
         x, y, xh = out[2][:, -1], out[3][:, -1], out[4][:, -1]
-    U, ell, Xn, Yn, XHn = (s[0] if len(s) == 1 else torch.cat(s, 1) for s in zip(*outs))
-    X = torch.cat((x0[:, None], Xn), 1)
+    U, ell, X, Y, XH = (_join(s, first) for s, first in zip(zip(*outs), (None, None, x0, y0, xh0)))
     crashed, first = crash.summarise(X.detach(), ref)
-    return Rollout(x=X, xh=torch.cat((xh0[:, None], XHn), 1), u=U,
-                   y=torch.cat((y0[:, None], Yn), 1), ell=ell,
+    return Rollout(x=X, xh=XH, u=U, y=Y, ell=ell,
                    loss=ell.mean(1), gains=gains if policy is None else torch.stack(thetas, 1),
                    features=None if policy is None else torch.stack(feats, 1), crashed=crashed, crash_step=first)
+
+
+def _join(chunks, first=None):
+    """``(B, K_i, ...)`` chunks (and the state ``first`` before them) -> ``(B, ΣK_i (+1), ...)``,
+    stored time-major like the engines' sweeps return them, so that the adjoint's sweep
+    reads it per step without a copy."""
+    if first is None and len(chunks) == 1:
+        return chunks[0]
+    parts = ([] if first is None else [first[None]]) + [c.transpose(0, 1) for c in chunks]
+    return torch.cat(parts, 0).transpose(0, 1)
+
+
+def time_major_take(gains, index):
+    """``gains[:, index]`` (B, N, 18), stored time-major (see ``_join``)."""
+    return gains.transpose(0, 1)[index].transpose(0, 1)
 
 
 @torch.no_grad()

@@ -1,15 +1,15 @@
 """The compiled engine gives the eager engine's numbers (float64, small shapes).
 
-``test_adjoint_loss_compiled_equals_eager_and_autograd`` always runs: the path that
-``adjoint_loss(..., path="compiled")`` and ``rollout(..., path="compiled")`` take (one
-forward sweep graph and one adjoint sweep graph, about two minutes cold on two cores,
-seconds on a warm inductor cache), checked against the eager adjoint and plain autograd.
-The others compile more graphs (single steps, the policy's chunked sweeps) and run with
-``METATUNE_TEST_COMPILED=1``; the checks that need no compilation always run.
+All tests share one loop and so one engine: two graphs (the closed-loop step and the
+adjoint step at B = 3, float64) are compiled once for the module, about a minute cold on
+two cores and seconds on a warm inductor cache. Checked: each compiled step and sweep
+against the eager engine, ``adjoint_loss(..., path="compiled")`` against the eager adjoint
+and plain autograd, the policy path's chunked sweeps, and the refusals.
 """
 from __future__ import annotations
 
 import os
+import shutil
 
 import pytest
 import torch
@@ -24,8 +24,9 @@ from metatune_torch.gains import default_gains
 from metatune_torch.policy import GainPolicy, metatune_features
 from metatune_torch.rollout import autograd_loss, rollout
 
-needs_compile = pytest.mark.skipif(os.environ.get("METATUNE_TEST_COMPILED") != "1",
-                                   reason="compiles inductor graphs (minutes cold); set METATUNE_TEST_COMPILED=1")
+# every compiling test shares the module's loop, hence one engine and its two graphs
+needs_compile = pytest.mark.skipif(shutil.which(os.environ.get("CXX", "g++")) is None,
+                                   reason="no C++ compiler for inductor")
 
 B, N = 3, 8
 RTOL = 1e-12
@@ -128,6 +129,7 @@ def test_steps_vjp_matches_eager_sweep(loop, engine, traj):
     assert_close(out, expected, "steps_vjp")
 
 
+@needs_compile
 def test_adjoint_loss_compiled_equals_eager_and_autograd(loop, traj):
     x0, xh0, ref, dist, noise = traj["inputs"]
     results = {}
