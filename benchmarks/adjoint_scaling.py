@@ -147,7 +147,8 @@ def main(args):
     ref_n = 2000 if 2000 in ns else max(ns)
     paths = list(args.paths)
     loop = ClosedLoop.default()
-    log.info("B = %d tasks, float32, CPU, %d thread(s), paths %s; times are wall seconds\n", B, args.threads, paths)
+    log.info("B = %d tasks, float32, CPU, %d thread(s), paths %s; times in CPU seconds (wall in brackets)\n",
+             B, args.threads, paths)
 
     compiled = {p: compile_time(loop, p, B, min(ns)) for p in paths if p != "eager"}
     for p, c in compiled.items():

@@ -17,23 +17,30 @@ a plain loop over steps:
   so they fuse with their neighbours instead of being ~10 µs ATen calls, and ``torch.cat``
   is lowered pointwise;
 * **C++ all the way and cheap code generation** — the wrapper that calls the kernels is
-  C++ (``cpp_wrapper``), and the kernels are scalar (``vec_isa_ok=False``): with
-  batch-first ``(B, n)`` rows vector loads are gathers and were not faster here, while
-  vector codegen took most of the compile time.
+  C++ (``cpp_wrapper``), intermediates come from one pooled allocation per call
+  (``memory_planning``), and the kernels are scalar (``vec_isa_ok=False``): measured at
+  B = 64, vectorised kernels were slower (169 vs 133 µs forward, 418 vs 261 µs adjoint
+  step) and took three times as long to compile, because with batch-first ``(B, n)`` rows
+  the vector loads are gathers.
 
-A whole-sweep variant (the step inside ``torch._higher_order_ops.scan``, one call for all
-``N`` steps) was built and measured first: its per-step time was no better than this loop's
-(148 vs ~135 µs forward at B = 64) and it took ~100 s to compile cold, because the scan
-body is traced four times on its way to a C++ while-loop. Two single-step graphs compile
-in about 45 s cold on two cores; inductor's FX graph cache makes a later process start in
-seconds.
+Measured and not taken (B = 64, float32, one thread, this 2-core VM): a whole-sweep
+variant (the step inside ``torch._higher_order_ops.scan``, one call for all ``N`` steps)
+was no faster per step (148 µs forward) and took ~100 s to compile cold, because the scan
+body is traced four times on its way to a C++ while-loop; 3×3 products as
+``(a[..., None] * b[..., None, :, :]).sum(-2)`` compiled 8 % faster but ran 13 % slower;
+``-ffp-contract=fast`` gained 3–5 % at the price of eager-different rounding. The two
+single-step graphs compile in about 50 s cold; inductor's FX graph cache makes a later
+process start in seconds. What a step costs now is the kernels themselves (about 2.3 µs
+per task-step forward, 5 µs adjoint), plus ~15 µs of AOT's Python wrapper per call.
 
 Numbers equal the eager engine's up to round-off (the unrolled 3×3 products add in the
 order of a naive product): float64 agrees to ~1e-14 relative over the tests' rollouts.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import gc
 import os
 import shutil
 
@@ -124,6 +131,21 @@ def _check_available():
                            "set CXX to choose one); use path='eager' instead")
 
 
+@contextlib.contextmanager
+def _no_gc():
+    """The cyclic garbage collector paused for one sweep. A sweep keeps thousands of
+    per-step tensors alive; the collector's passes over them cost 6 % of a sweep at
+    N = 250 and 16 % at N = 4000 (the cost grew with N). A sweep makes no reference cycles,
+    so reference counting frees everything as before; the previous state is restored."""
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
 def _refuse_graphs(args):
     if torch.is_grad_enabled() and any(a.requires_grad for a in args):
         raise RuntimeError("the compiled engine runs without an autograd graph (rollouts and the adjoint "
@@ -195,7 +217,7 @@ class CompiledEngine:
     # ---- sweeps ---------------------------------------------------------------------------
     def steps(self, x, xh, r, d, n_next, gains):
         _refuse_graphs((x, xh, r, d, n_next, gains))
-        with torch.no_grad():
+        with torch.no_grad(), _no_gc():
             series = _time_major(r, d, n_next, gains)
             x, xh = x.contiguous(), xh.contiguous()
             run = self._graph(closed_loop_step, (x, xh, *(s[0] for s in series)))
@@ -208,7 +230,7 @@ class CompiledEngine:
 
     def steps_vjp(self, x, xh, u, y_next, x_next, r, d, n_next, gains, w, lam_x, lam_xh):
         _refuse_graphs((x, xh, u, y_next, x_next, r, d, n_next, gains, w, lam_x, lam_xh))
-        with torch.no_grad():
+        with torch.no_grad(), _no_gc():
             series = _time_major(x, xh, u, y_next, x_next, r, d, n_next, gains)
             w, lam_x, lam_xh = w.contiguous(), lam_x.contiguous(), lam_xh.contiguous()
             run = self._graph(closed_loop_step_vjp, (*(s[0] for s in series), w, lam_x, lam_xh))
