@@ -41,9 +41,9 @@ def parse(argv=None):
     ap.add_argument("--horizons", type=int, nargs="+", default=None, help="horizons N to run")
     ap.add_argument("--paths", nargs="+", default=["eager", "compiled"], help="step engines to time")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
-    ap.add_argument("--repeats", type=int, default=3,
-                    help="runs per timing of the non-eager paths, median taken (eager and autograd run once: "
-                         "tens of seconds each)")
+    ap.add_argument("--repeats", type=int, default=5,
+                    help="interleaved rounds over all horizons for the non-eager paths, median taken "
+                         "(eager and autograd run once per horizon: tens of seconds each)")
     ap.add_argument("--big-batch", type=int, default=1024, help="B of the throughput table (0 skips it)")
     ap.add_argument("--skip-autograd-above", type=int, default=100000,
                     help="skip plain autograd for N above this (memory)")
@@ -98,12 +98,6 @@ def timed(fn):
     return time.process_time() - c0, time.perf_counter() - w0, out
 
 
-def median_of(repeats, fn):
-    """``timed`` ``repeats`` times: median CPU and wall seconds, and the last result."""
-    runs = [timed(fn) for _ in range(repeats)]
-    return statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs), runs[-1][2]
-
-
 def fit_slope(ns, ts):
     x = [math.log(n) for n in ns]
     y = [math.log(t) for t in ts]
@@ -156,41 +150,67 @@ def main(args):
                  p, os.environ.get("TORCHINDUCTOR_CACHE_DIR"), c["forward"], c["backward"], sum(c.values()))
 
     full = TaskDistribution(duration=max(ns) * 0.005).sample(B, seed=0, dtype=torch.float32)
-    res, crashed = {}, 0
-    for n in ns:
-        inputs = (full.x0, full.xh0, full.ref[:, :n], full.dist[:, :n], full.noise[:, :n + 1])
-        for label, J in (("fixed", 1), ("time-varying", max(1, n // 10))):
-            gains0 = default_gains(B, J, torch.float32)
-            keep = None
-            r = res[(n, label)] = {}
-            for p in paths:
-                if p == "eager" and n > args.skip_eager_above:
-                    r[p] = dict(fwd=NAN, adj=NAN, fwd_wall=NAN, adj_wall=NAN, mem=NAN, err=NAN)
-                    continue
-                reps = 1 if p == "eager" else args.repeats
-                t_fwd, w_fwd, ro = median_of(reps, lambda: rollout(loop, gains0, *inputs, path=p))
-                if keep is None:
-                    keep = ~ro.crashed
-                    crashed += int(ro.crashed.sum())
-                t_adj, w_adj, (g, m) = median_of(reps, lambda: grad_run(p, loop, gains0, inputs, keep))
-                r[p] = dict(fwd=t_fwd, adj=t_adj, fwd_wall=w_fwd, adj_wall=w_adj, mem=m, g=g)
-            if n <= args.skip_autograd_above:
-                t_ag, w_ag, (g_ag, m_ag) = timed(lambda: grad_run("autograd", loop, gains0, inputs, keep))
+    cells = [(n, label, J) for n in ns for label, J in (("fixed", 1), ("time-varying", max(1, n // 10)))]
+
+    def cell_inputs(n, J):
+        return default_gains(B, J, torch.float32), (full.x0, full.xh0, full.ref[:, :n], full.dist[:, :n],
+                                                    full.noise[:, :n + 1])
+
+    # the slow references, once per cell: eager adjoint and plain autograd (tens of seconds each)
+    res, crashed, fast = {}, 0, [p for p in paths if p != "eager"]
+    for n, label, J in cells:
+        gains0, inputs = cell_inputs(n, J)
+        ro = rollout(loop, gains0, *inputs)
+        keep = ~ro.crashed
+        crashed += int(ro.crashed.sum())
+        r = res[(n, label)] = {"keep": keep}
+        if "eager" in paths:
+            if n > args.skip_eager_above:
+                r["eager"] = dict(fwd=[NAN], adj=[NAN], fwd_wall=[NAN], adj_wall=[NAN], mem=NAN, g=None)
             else:
-                t_ag, w_ag, g_ag, m_ag = NAN, NAN, None, NAN
-            r["autograd"] = dict(adj=t_ag, adj_wall=w_ag, mem=m_ag)
-            for p in paths:
-                g = r[p].pop("g", None)
-                r[p]["err"] = NAN if g is None or g_ag is None else ((g - g_ag).abs().max() / g_ag.abs().max()).item()
-            log.info("N=%d %s: %s, autograd %.3f s", n, label,
-                     ", ".join(f"{p} forward {r[p]['fwd']:.3f} s adjoint {r[p]['adj']:.3f} s" for p in paths), t_ag)
+                t_fwd, w_fwd, _ = timed(lambda: rollout(loop, gains0, *inputs, path="eager"))
+                t_adj, w_adj, (g, m) = timed(lambda: grad_run("eager", loop, gains0, inputs, keep))
+                r["eager"] = dict(fwd=[t_fwd], adj=[t_adj], fwd_wall=[w_fwd], adj_wall=[w_adj], mem=m, g=g)
+        if n <= args.skip_autograd_above:
+            t_ag, w_ag, (g_ag, m_ag) = timed(lambda: grad_run("autograd", loop, gains0, inputs, keep))
+        else:
+            t_ag, w_ag, g_ag, m_ag = NAN, NAN, None, NAN
+        r["autograd"] = dict(adj=t_ag, adj_wall=w_ag, mem=m_ag, g=g_ag)
+        log.info("N=%d %s: %sautograd %.3f s", n, label,
+                 f"eager forward {r['eager']['fwd'][0]:.3f} s adjoint {r['eager']['adj'][0]:.3f} s, "
+                 if "eager" in paths else "", t_ag)
+
+    # the fast paths: --repeats rounds over all cells, interleaved, so that a slow or fast
+    # spell of the machine spreads over every N instead of bending the slope; medians taken
+    for p in fast:
+        for n, label, J in cells:
+            res[(n, label)][p] = dict(fwd=[], adj=[], fwd_wall=[], adj_wall=[])
+    for _ in range(args.repeats):
+        for p in fast:
+            for n, label, J in cells:
+                gains0, inputs = cell_inputs(n, J)
+                r = res[(n, label)][p]
+                t_fwd, w_fwd, _ = timed(lambda: rollout(loop, gains0, *inputs, path=p))
+                t_adj, w_adj, (g, m) = timed(lambda: grad_run(p, loop, gains0, inputs, res[(n, label)]["keep"]))
+                r["fwd"].append(t_fwd), r["fwd_wall"].append(w_fwd), r["adj"].append(t_adj), r["adj_wall"].append(w_adj)
+                r["mem"], r["g"] = m, g
+    for (n, label), r in res.items():
+        g_ag = r["autograd"].pop("g")
+        for p in paths:
+            q = r[p]
+            for k in ("fwd", "adj", "fwd_wall", "adj_wall"):
+                q[k] = statistics.median(q[k])
+            g = q.pop("g")
+            q["err"] = NAN if g is None or g_ag is None else ((g - g_ag).abs().max() / g_ag.abs().max()).item()
+        log.info("N=%d %s: %s", n, label,
+                 ", ".join(f"{p} forward {r[p]['fwd']:.3f} s adjoint {r[p]['adj']:.3f} s" for p in fast))
 
     head = " | ".join(f"{p} forward | {p} adjoint" for p in paths)
     log.info("\n## loss + gradient and forward-only time, B = %d: CPU seconds (wall seconds)\n", B)
     log.info("| N | gains | J | %s | autograd | %s |", head, " | ".join(f"speed-up {p}" for p in paths))
     log.info("|---|---|---|%s", "---|" * (3 * len(paths) + 1))
-    for (n, label), r in res.items():
-        J = 1 if label == "fixed" else max(1, n // 10)
+    for n, label, J in cells:
+        r = res[(n, label)]
         cells = " | ".join(f"{r[p]['fwd']:.3f} ({r[p]['fwd_wall']:.3f}) | {r[p]['adj']:.3f} ({r[p]['adj_wall']:.3f})"
                            for p in paths)
         ups = " | ".join(f"{r['autograd']['adj'] / r[p]['adj']:.2f}" for p in paths)
