@@ -18,10 +18,10 @@ a plain loop over steps:
   is lowered pointwise;
 * **C++ all the way and cheap code generation** — the wrapper that calls the kernels is
   C++ (``cpp_wrapper``), intermediates come from one pooled allocation per call
-  (``memory_planning``), and the kernels are scalar (``vec_isa_ok=False``): measured at
-  B = 64, vectorised kernels were slower (169 vs 133 µs forward, 418 vs 261 µs adjoint
-  step) and took three times as long to compile, because with batch-first ``(B, n)`` rows
-  the vector loads are gathers.
+  (``memory_planning``), and the kernels are scalar (``vec_isa_ok=False``): at B = 64,
+  vectorised kernels measured slower (169 vs 133 µs forward, 418 vs 261 µs adjoint step,
+  in two runs minutes apart) and took three times as long to compile (56 + 86 s vs 21 + 28 s):
+  with batch-first ``(B, n)`` rows the vector loads are gathers.
 
 Measured and not taken (B = 64, float32, one thread, this 2-core VM): a whole-sweep
 variant (the step inside ``torch._higher_order_ops.scan``, one call for all ``N`` steps)
