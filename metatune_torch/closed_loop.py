@@ -109,7 +109,9 @@ class Rollout:
     x (B,N+1,18), xh (B,N+1,24), u (B,N,4), y (B,N+1,15) (``y[:,0]`` measures x_0),
     ell (B,N), loss (B,) = mean over steps of ell, gains (B,J,18) the schedule applied,
     features (B,J,F) or None (policy inputs), crashed (B,) bool, crash_step (B,) long
-    (first step flagged, N if none).
+    (first step flagged, N if none). The per-step series are stored time-major (a
+    transposed view, so the adjoint reads them step by step without a copy): index them
+    freely, call ``.contiguous()`` before ``.view``.
     """
 
     x: torch.Tensor

@@ -15,8 +15,8 @@ schedule), the adjoint's backward calls ``steps_vjp`` once for the whole horizon
 
 ``eager`` runs ``closed_loop.closed_loop_step`` / ``closed_loop_step_vjp`` op by op in a
 Python loop (differentiable by autograd): the reference path that tests compare every
-faster path to. ``compiled`` (``compiled.py``) fuses the same functions and the loop over
-steps with torch.compile; it must give the same numbers.
+faster path to. ``compiled`` (``compiled.py``) has inductor fuse each of the same two
+functions into one C++ call and loops over those; it must give the same numbers.
 """
 from __future__ import annotations
 
