@@ -31,7 +31,8 @@ body is traced four times on its way to a C++ while-loop; 3×3 products as
 ``-ffp-contract=fast`` gained 3–5 % at the price of eager-different rounding. The two
 single-step graphs compile in about 50 s cold; inductor's FX graph cache makes a later
 process start in seconds. What a step costs now is the kernels themselves (about 2.3 µs
-per task-step forward, 5 µs adjoint), plus ~15 µs of AOT's Python wrapper per call.
+per task-step forward, 5 µs adjoint at B = 64), plus the Python wrapper AOT puts around
+each call and the sweeps' O(N) copies (about 30 % of a loss + gradient together).
 
 Numbers equal the eager engine's up to round-off (the unrolled 3×3 products add in the
 order of a naive product): float64 agrees to ~1e-14 relative over the tests' rollouts.
