@@ -25,6 +25,19 @@ def timed(fn, repeats: int = 1):
     return statistics.median(times), out
 
 
+def clock(fn, repeats: int = 1):
+    """Median wall and CPU seconds of ``fn()`` over ``repeats`` runs, and the last result.
+    CPU time is this process's: it leaves out time a shared VM's hypervisor steals (and
+    the child processes a compiler runs, which wall time includes)."""
+    wall, cpu, out = [], [], None
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return statistics.median(wall), statistics.median(cpu), out
+
+
 class SavedTensorBytes:
     """Bytes held for the backward pass: every tensor saved by autograd (or by a custom
     Function's ``save_for_backward``) during the ``with`` block, each storage counted

@@ -61,11 +61,10 @@ if ARGS is not None:  # before torch is imported, so the compile time is a cold 
 import logging  # noqa: E402
 import math  # noqa: E402
 import statistics  # noqa: E402
-import time  # noqa: E402
 
 import torch  # noqa: E402
 
-from _common import SavedTensorBytes, setup  # noqa: E402
+from _common import SavedTensorBytes, clock, setup  # noqa: E402
 from metatune_torch.adjoint import adjoint_loss  # noqa: E402
 from metatune_torch.closed_loop import ClosedLoop  # noqa: E402
 from metatune_torch.gains import default_gains  # noqa: E402
@@ -90,14 +89,6 @@ def grad_run(method, loop, gains0, inputs, keep):
     return g, mem.nbytes
 
 
-def timed(fn):
-    """``(cpu, wall, result)`` of one ``fn()``: this process's CPU seconds (the figure the
-    ratios use: it leaves out time a shared VM's hypervisor steals) and wall seconds."""
-    w0, c0 = time.perf_counter(), time.process_time()
-    out = fn()
-    return time.process_time() - c0, time.perf_counter() - w0, out
-
-
 def fit_slope(ns, ts):
     x = [math.log(n) for n in ns]
     y = [math.log(t) for t in ts]
@@ -114,8 +105,8 @@ def compile_time(loop, path, B, n):
     out = {}
     for what, fn in (("forward", lambda: rollout(loop, gains0, *tb.inputs(), path=path)),
                      ("backward", lambda: grad_run(path, loop, gains0, tb.inputs(), keep))):
-        _, first, _ = timed(fn)  # wall: compiling runs gcc in child processes
-        _, steady, _ = timed(fn)
+        first, _, _ = clock(fn)  # wall: compiling runs gcc in child processes
+        steady, _, _ = clock(fn)
         out[what] = first - steady
     return out
 
@@ -128,8 +119,8 @@ def throughput(loop, paths, B, n=200):
     rows = {}
     for path in paths:
         grad_run(path, loop, gains0, tb.inputs(), keep)  # warm-up (a new batch size compiles once)
-        t_fwd = min(timed(lambda: rollout(loop, gains0, *tb.inputs(), path=path))[0] for _ in range(2))
-        t_grad = min(timed(lambda: grad_run(path, loop, gains0, tb.inputs(), keep))[0] for _ in range(2))
+        t_fwd = min(clock(lambda: rollout(loop, gains0, *tb.inputs(), path=path))[1] for _ in range(2))
+        t_grad = min(clock(lambda: grad_run(path, loop, gains0, tb.inputs(), keep))[1] for _ in range(2))
         rows[path] = (B * n / t_fwd, B * n / t_grad)
     return rows
 
@@ -168,11 +159,11 @@ def main(args):
             if n > args.skip_eager_above:
                 r["eager"] = dict(fwd=[NAN], adj=[NAN], fwd_wall=[NAN], adj_wall=[NAN], mem=NAN, g=None)
             else:
-                t_fwd, w_fwd, _ = timed(lambda: rollout(loop, gains0, *inputs, path="eager"))
-                t_adj, w_adj, (g, m) = timed(lambda: grad_run("eager", loop, gains0, inputs, keep))
+                w_fwd, t_fwd, _ = clock(lambda: rollout(loop, gains0, *inputs, path="eager"))
+                w_adj, t_adj, (g, m) = clock(lambda: grad_run("eager", loop, gains0, inputs, keep))
                 r["eager"] = dict(fwd=[t_fwd], adj=[t_adj], fwd_wall=[w_fwd], adj_wall=[w_adj], mem=m, g=g)
         if n <= args.skip_autograd_above:
-            t_ag, w_ag, (g_ag, m_ag) = timed(lambda: grad_run("autograd", loop, gains0, inputs, keep))
+            w_ag, t_ag, (g_ag, m_ag) = clock(lambda: grad_run("autograd", loop, gains0, inputs, keep))
         else:
             t_ag, w_ag, g_ag, m_ag = NAN, NAN, None, NAN
         r["autograd"] = dict(adj=t_ag, adj_wall=w_ag, mem=m_ag, g=g_ag)
@@ -190,8 +181,8 @@ def main(args):
             for n, label, J in cells:
                 gains0, inputs = cell_inputs(n, J)
                 r = res[(n, label)][p]
-                t_fwd, w_fwd, _ = timed(lambda: rollout(loop, gains0, *inputs, path=p))
-                t_adj, w_adj, (g, m) = timed(lambda: grad_run(p, loop, gains0, inputs, res[(n, label)]["keep"]))
+                w_fwd, t_fwd, _ = clock(lambda: rollout(loop, gains0, *inputs, path=p))
+                w_adj, t_adj, (g, m) = clock(lambda: grad_run(p, loop, gains0, inputs, res[(n, label)]["keep"]))
                 r["fwd"].append(t_fwd), r["fwd_wall"].append(w_fwd), r["adj"].append(t_adj), r["adj_wall"].append(w_adj)
                 r["mem"], r["g"] = m, g
     for (n, label), r in res.items():

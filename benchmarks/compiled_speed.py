@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -52,6 +51,7 @@ os.environ["TORCHINDUCTOR_CACHE_DIR"] = ARGS.cache_dir  # before torch is import
 
 import torch  # noqa: E402
 
+from _common import clock as timed  # noqa: E402
 from metatune_torch import layout as L  # noqa: E402
 from metatune_torch.adjoint import adjoint_loss  # noqa: E402
 from metatune_torch.closed_loop import ClosedLoop, closed_loop_step, closed_loop_step_vjp  # noqa: E402
@@ -59,17 +59,6 @@ from metatune_torch.engines import make_engine  # noqa: E402
 from metatune_torch.gains import default_gains  # noqa: E402
 from metatune_torch.rollout import autograd_loss, rollout  # noqa: E402
 from metatune_torch.tasks import TaskDistribution  # noqa: E402
-
-
-def timed(fn, repeats):
-    """Median wall and CPU seconds of ``fn()`` and its last result."""
-    wall, cpu, out = [], [], None
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        out = fn()
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-    return statistics.median(wall), statistics.median(cpu), out
 
 
 def fmt(wall, cpu, per=1, unit="s"):
