@@ -49,6 +49,7 @@ import torch
 from torch.overrides import TorchFunctionMode
 
 from .closed_loop import ClosedLoop, closed_loop_step, closed_loop_step_vjp
+from .engines import sweep, sweep_vjp
 
 # inductor settings for every graph of this engine on CPU (part of the FX-graph-cache key)
 INDUCTOR_OPTIONS = {
@@ -221,13 +222,7 @@ class CompiledEngine:
         with torch.no_grad(), _no_gc():
             series = _time_major(r, d, n_next, gains)
             x, xh = x.contiguous(), xh.contiguous()
-            run = self._graph(closed_loop_step, (x, xh, *(s[0] for s in series)))
-            outs = []
-            for rk, dk, nk, gk in zip(*series):
-                out = run(x, xh, rk, dk, nk, gk)
-                x, xh = out[2], out[4]
-                outs.append(out)
-            return _batch_first(outs)
+            return sweep(self._graph(closed_loop_step, (x, xh, *(s[0] for s in series))), x, xh, series)
 
     def steps_vjp(self, x, xh, u, y_next, x_next, r, d, n_next, gains, w, lam_x, lam_xh):
         _refuse_graphs((x, xh, u, y_next, x_next, r, d, n_next, gains, w, lam_x, lam_xh))
@@ -235,12 +230,7 @@ class CompiledEngine:
             series = _time_major(x, xh, u, y_next, x_next, r, d, n_next, gains)
             w, lam_x, lam_xh = w.contiguous(), lam_x.contiguous(), lam_xh.contiguous()
             run = self._graph(closed_loop_step_vjp, (*(s[0] for s in series), w, lam_x, lam_xh))
-            grads = []
-            for args in reversed(list(zip(*series))):
-                lam_x, lam_xh, *g = run(*args, w, lam_x, lam_xh)
-                grads.append(g)
-            grads.reverse()
-            return (lam_x, lam_xh, *_batch_first(grads))
+            return sweep_vjp(run, series, w, lam_x, lam_xh)
 
 
 def _time_major(*series):
@@ -248,10 +238,3 @@ def _time_major(*series):
     take without a further copy. A series stored time-major (a transposed view, as the
     sweeps return them) is not copied at all."""
     return tuple(t.detach().transpose(0, 1).contiguous().unbind(0) for t in series)
-
-
-def _batch_first(per_step):
-    """Per-step output tuples -> one ``(B, K, n)`` tensor per output, stored time-major
-    (a transposed view of a ``(K, B, n)`` stack): the adjoint sweep reads it back per step
-    without a copy, and one stack per output is all the copying done."""
-    return tuple(torch.stack(s, 0).transpose(0, 1) for s in zip(*per_step))

@@ -38,19 +38,41 @@ class EagerEngine:
         self.step_vjp = partial(closed_loop_step_vjp, loop)
 
     def steps(self, x, xh, r, d, n_next, gains):
-        outs = []
-        for k in range(r.shape[1]):
-            u, ell, x, y, xh = self.step(x, xh, r[:, k], d[:, k], n_next[:, k], gains[:, k])
-            outs.append((u, ell, x, y, xh))
-        return tuple(torch.stack(s, 1) for s in zip(*outs))
+        return sweep(self.step, x, xh, [t.unbind(1) for t in (r, d, n_next, gains)])
 
     def steps_vjp(self, x, xh, u, y_next, x_next, r, d, n_next, gains, w, lam_x, lam_xh):
-        K = r.shape[1]
-        grads = [None] * K
-        for k in range(K - 1, -1, -1):
-            lam_x, lam_xh, *grads[k] = self.step_vjp(x[:, k], xh[:, k], u[:, k], y_next[:, k], x_next[:, k],
-                                                     r[:, k], d[:, k], n_next[:, k], gains[:, k], w, lam_x, lam_xh)
-        return (lam_x, lam_xh, *(torch.stack(g, 1) for g in zip(*grads)))
+        series = [t.unbind(1) for t in (x, xh, u, y_next, x_next, r, d, n_next, gains)]
+        return sweep_vjp(self.step_vjp, series, w, lam_x, lam_xh)
+
+
+def sweep(step, x, xh, series):
+    """``K`` closed-loop steps of ``step`` from ``(x, xh)``; ``series``: the per-step
+    ``(r_k, d_k, n_{k+1}, Θ_k)`` as four length-K sequences of ``(B, n)`` tensors. Every
+    engine's ``steps`` is this loop over its own ``step``."""
+    outs = []
+    for args in zip(*series):
+        out = step(x, xh, *args)
+        x, xh = out[2], out[4]
+        outs.append(out)
+    return stack_time_major(outs)
+
+
+def sweep_vjp(step_vjp, series, w, lam_x, lam_xh):
+    """The adjoint over ``K`` steps, last to first; ``series``: the nine per-step inputs of
+    ``step_vjp`` before ``w`` as length-K sequences. Every engine's ``steps_vjp``."""
+    grads = []
+    for args in reversed(list(zip(*series))):
+        lam_x, lam_xh, *g = step_vjp(*args, w, lam_x, lam_xh)
+        grads.append(g)
+    grads.reverse()
+    return (lam_x, lam_xh, *stack_time_major(grads))
+
+
+def stack_time_major(per_step):
+    """Per-step output tuples -> one ``(B, K, n)`` tensor per output, stored time-major
+    (a transposed view of a ``(K, B, n)`` stack): an adjoint sweep reads it back per step
+    without a copy, and one stack per output is all the copying done."""
+    return tuple(torch.stack(s, 0).transpose(0, 1) for s in zip(*per_step))
 
 
 def make_engine(loop: ClosedLoop, path: str = "eager"):
