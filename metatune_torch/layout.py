@@ -5,16 +5,33 @@ these slices name the parts. Frames and units (DESIGN.md §3): world frame NED
 (z down, gravity ``+g e3``), body frame FRD, SI units. Rotation matrices are stored
 row-major, ``R.reshape(B, 9)``; ``R`` maps body to world coordinates.
 
-Plant state ``x`` (22)
-    p   [0:3]   position, world NED, m
-    v   [3:6]   velocity, world NED, m/s
-    R   [6:15]  attitude, body FRD -> world NED, row-major
-    W   [15:18] body rate Omega, body FRD, rad/s
-    U   [18:22] actuated wrench after the motor lag: thrust f (N) and torque tau (N·m);
-                the rigid body proper is the first 18 entries (``X_BODY_DIM``)
+Plant state ``x`` (95): the rigid body, the actuators, a measurement delay line and the
+plant's own physical parameters (constant in time, one set per task: domain randomisation
+needs per-task plants, and carrying them as constant states gives their gradient, i.e.
+system identification, from the same adjoint sweep)
+    p    [0:3]   position, world NED, m
+    v    [3:6]   velocity, world NED, m/s
+    R    [6:15]  attitude, body FRD -> world NED, row-major
+    W    [15:18] body rate Omega, body FRD, rad/s
+                 (the rigid body proper is the first 18 entries, ``X_BODY_DIM``)
+    U    [18:22] actuated wrench after allocation, rotor saturation and the motor lag:
+                 thrust f (N) and torque tau (N·m, body FRD)
+    BUF  [22:82] delay line of ``MAX_DELAY`` slots; slot i (``X_BUF_SLOT(i)``, 15 each)
+                 holds the measured part (p, R, W, in ``y``'s layout) of the body state
+                 i + 1 control steps before this one
+    PAR  [82:95] plant parameters, per task, constant:
+        mass      [82]     kg
+        inertia   [83:86]  (Jxx, Jyy, Jzz) kg·m²
+        drag      [86]     linear translational drag c_v, N/(m/s) (force −c_v v, world)
+        ang_damp  [87]     angular damping c_W, N·m/(rad/s) (torque −c_W Ω, body)
+        lag       [88]     motor lag per control step a = 1 − exp(−dt/τ_m) (1: no lag)
+        t_max     [89]     maximum thrust per rotor, N
+        delay_w   [90:95]  weights of delays 0..MAX_DELAY steps (sum 1; one-hot for an
+                           integer latency): y measures Σ_i w_i (state i steps ago)
 
-Observer state ``xh`` (24)
-    p, v, d_f (world, N), R, W, d_tau (body, N·m)   in that order
+Observer state ``xh`` (28)
+    p, v, d_f (world, N), R, W, d_tau (body, N·m), U (4: the estimated actuated wrench
+    f N, tau N·m, the command passed through the nominal motor lag)   in that order
 
 Control ``u`` (4)
     f [0] total thrust along -b3, N;  tau [1:4] body torque, FRD, N·m
@@ -38,14 +55,33 @@ Gains ``Theta`` (18): controller theta (12) then observer psi (6), see ``gains.p
 """
 from __future__ import annotations
 
-X_DIM, XH_DIM, U_DIM, Y_DIM, NOISE_DIM, DIST_DIM, REF_DIM, GAIN_DIM = 22, 24, 4, 15, 9, 6, 25, 18
+MAX_DELAY = 4  # control steps the delay line holds (20 ms at the default 5 ms)
+U_DIM, Y_DIM, NOISE_DIM, DIST_DIM, REF_DIM, GAIN_DIM = 4, 15, 9, 6, 25, 18
 X_BODY_DIM = 18
+X_PAR_DIM = 8 + MAX_DELAY + 1
+X_DIM = X_BODY_DIM + U_DIM + MAX_DELAY * Y_DIM + X_PAR_DIM   # 95
+XH_DIM = 28
 
 # plant state
 X_P, X_V, X_R, X_W, X_U = slice(0, 3), slice(3, 6), slice(6, 15), slice(15, 18), slice(18, 22)
+X_BUF = slice(22, 22 + MAX_DELAY * Y_DIM)
+X_PAR = slice(X_BUF.stop, X_DIM)
+_p = X_PAR.start
+X_MASS, X_INERTIA, X_DRAG, X_ANGDAMP, X_LAG, X_TMAX, X_DELAY_W = (
+    slice(_p, _p + 1), slice(_p + 1, _p + 4), slice(_p + 4, _p + 5), slice(_p + 5, _p + 6),
+    slice(_p + 6, _p + 7), slice(_p + 7, _p + 8), slice(_p + 8, X_DIM))
+
+
+def X_BUF_SLOT(i: int) -> slice:
+    """Delay-line slot ``i`` (0-based): the measured part of the state ``i + 1`` steps ago."""
+    if not 0 <= i < MAX_DELAY:
+        raise IndexError(f"delay slot must lie in [0, {MAX_DELAY}), got {i}")
+    return slice(X_BUF.start + i * Y_DIM, X_BUF.start + (i + 1) * Y_DIM)
+
+
 # observer state
-XH_P, XH_V, XH_DF, XH_R, XH_W, XH_DT = (
-    slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 18), slice(18, 21), slice(21, 24))
+XH_P, XH_V, XH_DF, XH_R, XH_W, XH_DT, XH_U = (
+    slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 18), slice(18, 21), slice(21, 24), slice(24, 28))
 # control
 U_F, U_TAU = slice(0, 1), slice(1, 4)
 # measurement
