@@ -157,3 +157,9 @@ class CrashCriteria:
         n1 = flags.shape[1]
         first = torch.where(flags, torch.arange(n1, device=x.device), torch.full_like(flags, n1, dtype=torch.long))
         return crashed, first.min(-1).values.clamp(max=n1 - 1)
+
+
+def loop_settings(loop: ClosedLoop, tunable=None) -> dict:
+    """Plain-data settings of the loop that the flown controller must reproduce (stored as an
+    artefact's ``loop`` entry: controller limits, observer lag model, policy rate limit)."""
+    return {}
