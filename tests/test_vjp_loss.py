@@ -26,8 +26,25 @@ def _yaw(angle):
     return exp_so3(torch.tensor([0.0, 0.0, angle], dtype=F64).expand(B, 3))
 
 
-def _inputs(loss, case, seed=0):
-    """``(x, xh, u, r, d)`` for one named operating point."""
+def _plant_block(gen, nominal: bool):
+    """Actuated wrench, delay line and per-task parameters (B, 77) of a plant state: the
+    vehicle's own numbers (``nominal``) or a per-task perturbation of each."""
+    rnd = lambda *s: torch.randn(*s, generator=gen, dtype=F64)  # noqa: E731
+    v = SIH_QUADX
+    U = torch.cat((v.hover_thrust + rnd(B, 1), 0.05 * rnd(B, 3)), dim=-1)
+    buf = rnd(B, L.MAX_DELAY * L.Y_DIM)
+    one = torch.ones(B, 1, dtype=F64)
+    par = torch.cat((v.mass * one, torch.tensor(v.inertia, dtype=F64).expand(B, 3), v.drag * one,
+                     v.angular_damping * one, 0.1 * one, v.max_rotor_thrust * one,
+                     torch.nn.functional.one_hot(torch.arange(B) % (L.MAX_DELAY + 1), L.MAX_DELAY + 1).to(F64)), -1)
+    if not nominal:
+        par[:, :8] = par[:, :8] * (1 + 0.3 * torch.rand(B, 8, generator=gen, dtype=F64))
+    return torch.cat((U, buf, par), dim=-1)
+
+
+def _inputs(loss, case, seed=0, nominal=False):
+    """``(x, xh, u, r, d)`` for one named operating point (per-task plant parameters off
+    the nominal unless ``nominal``)."""
     gen = torch.Generator().manual_seed(seed)
     rnd = lambda *s: torch.randn(*s, generator=gen, dtype=F64)  # noqa: E731
     rot = lambda: exp_so3(rnd(B, 3))  # noqa: E731
@@ -48,8 +65,9 @@ def _inputs(loss, case, seed=0):
         R_ref, R_hat = R @ _yaw(math.pi), R @ _yaw(-math.pi)
     else:
         assert case == "generic", case
-    x = torch.cat((rnd(B, 3), rnd(B, 3), R.reshape(B, 9), W), dim=-1)
-    xh = torch.cat((rnd(B, 3), rnd(B, 3), rnd(B, 3), R_hat.reshape(B, 9), rnd(B, 3), 0.05 * rnd(B, 3)), dim=-1)
+    x = torch.cat((rnd(B, 3), rnd(B, 3), R.reshape(B, 9), W, _plant_block(gen, nominal)), dim=-1)
+    xh = torch.cat((rnd(B, 3), rnd(B, 3), rnd(B, 3), R_hat.reshape(B, 9), rnd(B, 3), 0.05 * rnd(B, 3),
+                    rnd(B, 4)), dim=-1)
     r = torch.cat((rnd(B, 16), R_ref.reshape(B, 9)), dim=-1)
     r[:, L.R_YAW] = 0.0 if case == "hover" else r[:, L.R_YAW]
     d = torch.cat((rnd(B, 3), 0.05 * rnd(B, 3)), dim=-1)
@@ -80,7 +98,9 @@ def test_random_weights_touch_every_entry():
     """With all weights > 0 every used input entry gets a nonzero gradient (none silently dropped)."""
     loss = TrackingLoss(SIH_QUADX, _random_weights())
     g = loss.vjp(*_inputs(loss, "generic"), torch.ones(B, dtype=F64))
-    unused = {3: [L.R_A, L.R_YAW, L.R_DW]}  # reference entries ℓ does not read
+    # entries ℓ does not read: the delay line, the lag, t_max, the delay weights, the
+    # estimated wrench, and reference a_d, yaw, dW_d
+    unused = {0: [L.X_BUF, L.X_LAG, L.X_TMAX, L.X_DELAY_W], 1: [L.XH_U], 3: [L.R_A, L.R_YAW, L.R_DW]}
     for i, gi in enumerate(g):
         nz = (gi != 0).all(0)
         for sl in unused.get(i, []):
@@ -89,10 +109,34 @@ def test_random_weights_touch_every_entry():
         assert nz.all(), f"input {i}: zero gradient at {(~nz).nonzero().flatten().tolist()}"
 
 
-def test_errors_and_step_unchanged():
-    """``errors``/``step`` equal the unbatched formulas they were before ``vjp`` shared them."""
+def test_lumped_disturbance_is_what_the_nominal_model_misses():
+    """``d*`` is exactly the force/torque the observer's nominal model must add to reproduce
+    the true plant's accelerations (per-task mass, inertia, drag, damping), and the wind
+    itself on the nominal plant."""
     loss = TrackingLoss(SIH_QUADX, _random_weights())
     x, xh, u, r, d = _inputs(loss, "generic")
+    d_f, d_t = loss._lumped(x, d)[:2]
+    v, W, b3 = x[:, L.X_V], x[:, L.X_W], L.mat(x[:, L.X_R])[:, :, 2]
+    f, tau = x[:, 18:19], x[:, 19:22]
+    m, J, c, cw = x[:, L.X_MASS], x[:, L.X_INERTIA], x[:, L.X_DRAG], x[:, L.X_ANGDAMP]
+    veh = SIH_QUADX
+    Jn = torch.tensor(veh.inertia, dtype=F64)
+    acc_true = -f * b3 / m + (d[:, :3] - c * v) / m
+    acc_model = -f * b3 / veh.mass - veh.drag * v / veh.mass + d_f / veh.mass
+    torch.testing.assert_close(acc_model, acc_true, rtol=1e-12, atol=1e-12)
+    alpha_true = (tau + d[:, 3:] - torch.cross(W, J * W, dim=-1) - cw * W) / J
+    alpha_model = (tau + d_t - torch.cross(W, Jn * W, dim=-1) - veh.angular_damping * W) / Jn
+    torch.testing.assert_close(alpha_model, alpha_true, rtol=1e-12, atol=1e-12)
+    x_nom = _inputs(loss, "generic", nominal=True)[0]
+    d_f, d_t = loss._lumped(x_nom, d)[:2]
+    torch.testing.assert_close(torch.cat((d_f, d_t), -1), d, rtol=1e-12, atol=1e-12)
+
+
+def test_errors_and_step_unchanged():
+    """``errors``/``step`` equal the unbatched formulas they were before ``vjp`` shared them
+    (on the nominal plant, where the lumped disturbance is the wind itself)."""
+    loss = TrackingLoss(SIH_QUADX, _random_weights())
+    x, xh, u, r, d = _inputs(loss, "generic", nominal=True)
     w = loss.weights
     R = L.mat(x[:, L.X_R])
     e_x = torch.cat((x[:, L.X_P] - r[:, L.R_P], x[:, L.X_V] - r[:, L.R_V],
@@ -104,8 +148,8 @@ def test_errors_and_step_unchanged():
     ref = ((x.new_tensor(w.w_x) * e_x * e_x).sum(-1) + (x.new_tensor(w.w_xh) * e_xh * e_xh).sum(-1)
            + w.lambda_u * (e_u * e_u).sum(-1))
     for a, b in zip(loss.errors(x, xh, u, r, d), (e_x, e_xh, e_u)):
-        assert torch.equal(a, b)
-    assert torch.equal(loss.step(x, xh, u, r, d), ref)
+        torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-13)
+    torch.testing.assert_close(loss.step(x, xh, u, r, d), ref, rtol=1e-13, atol=1e-13)
 
 
 def test_first_call_in_inference_mode_does_not_break_autograd():
