@@ -21,6 +21,12 @@ eso:                  # fixed shape of the ESO's fal nonlinearity (observer.py)
   alpha2: 0.5
   delta_p: 0.05       # m
   delta_R: 0.05       # rad
+controller:           # controller.ControllerLimits: what the controller may ask of the rotors (null: unlimited)
+  drag_ff: true       # feed the vehicle's known linear drag forward (-c_v v_d in the thrust vector)
+  tilt_max_deg: 55.0  # max angle of the thrust vector from vertical, deg (PX4: MPC_TILTMAX_AIR)
+  thrust_min_frac: 0.1  # min vertical thrust, fraction of 4 x max_rotor_thrust
+  thrust_max_frac: 0.9  # max |thrust vector|, fraction of 4 x max_rotor_thrust (headroom for torques)
+  yaw_torque_max: 0.1   # N m, |tau_z| bound (yaw has the lowest priority)
 gain_bounds: null     # null = gains.DEFAULT_BOUNDS, or {lo: [18 values], hi: [18 values]}
 
 hydra:

@@ -15,7 +15,8 @@ without one, ``torch.func.vjp`` of its ``step``. Gains are accumulated per step 
 summed per zero-order-hold interval once at the end, so time-varying gains cost the
 same sweep as fixed ones. With a :class:`~metatune_torch.gain_sources.PolicyGains`
 source, ``∂L/∂Θ_j`` is pulled back through the policy on the stored (detached) features
-in one batched call: ``∇_ξ = Σ_j (∂Θ_j/∂ξ)ᵀ ∂L/∂Θ_j`` — one rollout per training step.
+in one batched call (and the rate limiter's short recursion over the J updates):
+``∇_ξ = Σ_j (∂Θ_j/∂ξ)ᵀ ∂L/∂Θ_j`` — one rollout per training step.
 
 Crashed tasks (see ``CrashCriteria``) get zero gradient rather than NaN, so one diverged
 task never poisons an optimizer step; the caller sees them in ``Rollout.crashed``.
@@ -80,8 +81,8 @@ class _AdjointRollout(torch.autograd.Function):
             if source.grad_hook is not None:
                 g_gains = source.grad_hook(g_gains)
             with torch.enable_grad():
-                out = source.policy(feats.reshape(B * J, -1))
-                grads = torch.autograd.grad(out, params, g_gains.reshape(B * J, -1), allow_unused=True)
+                out = source.gains_from_features(feats)
+                grads = torch.autograd.grad(out, params, g_gains, allow_unused=True)
             g_params = tuple(torch.zeros_like(p) if g is None else g for p, g in zip(params, grads))
         g_x0 = lam_x if need[3] else None
         g_xh0 = lam_xh if need[4] else None

@@ -2,9 +2,11 @@
 
 * a tensor ``Θ`` of shape ``(B, J, 18)``: interval ``j(k) = ⌊k J / N⌋`` (J = 1: fixed gains);
 * :class:`PolicyGains`: a module evaluated every ``period_steps`` control steps on
-  features of the live closed loop (measurement, estimate, reference, task features,
-  time). The features are *detached* (exogenous, as in the paper) so the gradient reaches
-  the policy weights only through the gains it outputs, by the chain rule.
+  features of the live closed loop (measurement, estimate, reference, task features).
+  The features are *detached* (exogenous, as in the paper) so the gradient reaches
+  the policy weights only through the gains it outputs, by the chain rule. Its outputs
+  ``η_j`` pass a smooth rate limiter (:func:`rate_limited`) so that the applied gains
+  ``Θ_j`` cannot chatter; the limiter is part of the differentiated map.
 """
 from __future__ import annotations
 
@@ -31,10 +33,34 @@ class PolicyGains:
     features: Callable
     period_steps: int
     grad_hook: Optional[Callable] = None  # applied to ∂L/∂Θ (B,J,18) before the policy's chain rule
+    max_step: Optional[torch.Tensor] = None  # (18,) largest change of each gain per update (None: no limit)
 
     def __post_init__(self):
         if int(self.period_steps) < 1:
             raise ValueError(f"policy.period_steps must be >= 1, got {self.period_steps}")
+        if self.max_step is not None and not bool((torch.as_tensor(self.max_step) > 0).all()):
+            raise ValueError("policy rate limit: max_step must be > 0 for every gain")
+
+    def next_gains(self, prev: Optional[torch.Tensor], feats: torch.Tensor) -> torch.Tensor:
+        """Θ_j (B,18) from the features ``feats`` (B,F) and the previous gains ``prev`` (None
+        at the first update, where Θ_0 = η_0)."""
+        eta = self.policy(feats)
+        if prev is None or self.max_step is None:
+            return eta
+        return rate_limited(prev, eta, self.max_step.to(eta))
+
+    def gains_from_features(self, feats: torch.Tensor) -> torch.Tensor:
+        """The whole schedule Θ (B,J,18) from stored features (B,J,F), differentiably in the
+        policy's parameters: one batched policy call, then the limiter's short recursion."""
+        B, J = feats.shape[:2]
+        eta = self.policy(feats.reshape(B * J, -1)).reshape(B, J, -1)
+        if self.max_step is None:
+            return eta
+        rho = self.max_step.to(eta)
+        out = [eta[:, 0]]
+        for j in range(1, J):
+            out.append(rate_limited(out[-1], eta[:, j], rho))
+        return torch.stack(out, 1)
 
     def n_intervals(self, n_steps: int) -> int:
         return -(-n_steps // self.period_steps)
@@ -44,6 +70,13 @@ class PolicyGains:
 
     def params(self) -> tuple:
         return tuple(p for p in self.policy.parameters() if p.requires_grad)
+
+
+def rate_limited(prev: torch.Tensor, target: torch.Tensor, max_step: torch.Tensor) -> torch.Tensor:
+    """``prev + ρ tanh((target − prev) / ρ)``: moves toward ``target`` by at most ``ρ`` per
+    call, never past it (so gains inside their bounds stay inside), smoothly (its
+    derivative is continuous, so the gradient through a policy is well defined)."""
+    return prev + max_step * torch.tanh((target - prev) / max_step)
 
 
 def schedule_index(n_steps: int, n_intervals: int, device=None) -> torch.Tensor:

@@ -8,7 +8,10 @@ and non-differentiable, and calls the same observer and controller modules as th
 training loop, so what is evaluated is what was trained.
 
 Tick ``k`` with measurement ``y_k``: ``x̂_k = o(x̂_{k−1}, u_{k−1}, y_k; ψ)`` (skipped at the
-first tick, where ``x̂_0`` comes from ``y_0``), then ``u_k = h(x̂_k, r_k; θ)``.
+first tick, where ``x̂_0`` comes from ``y_0``), then ``u_k = h(x̂_k, r_k; θ)``. The observer
+and controller are built from the artefact's ``loop`` settings (controller limits, drag
+feed-forward, the observer's motor-lag model, the policy's rate limit:
+``closed_loop.flight_modules``), so they are the modules the artefact was trained with.
 """
 from __future__ import annotations
 
@@ -18,9 +21,8 @@ import torch
 
 from . import layout as L
 from .artefact import Artefact
-from .controller import GeometricController
-from .gain_sources import schedule_index
-from .observer import ExtendedStateObserver
+from .closed_loop import flight_modules
+from .gain_sources import PolicyGains, schedule_index
 
 
 class OnlineController:
@@ -30,10 +32,12 @@ class OnlineController:
                  dtype=torch.float64, device=None):
         self.art, self.B = artefact, batch
         self.dtype, self.device = dtype, device
-        self.observer = ExtendedStateObserver(artefact.vehicle, artefact.dt, artefact.eso)
-        self.controller = GeometricController(artefact.vehicle)
+        self.observer, self.controller, rate_limit = flight_modules(artefact.vehicle, artefact.dt, artefact.eso,
+                                                                    getattr(artefact, "loop", {}))
         if artefact.policy is not None:
             self.policy = artefact.policy.to(dtype=dtype, device=device)
+            step = None if not rate_limit else rate_limit * self.policy.span.to(dtype)
+            self.source = PolicyGains(self.policy, artefact.features, artefact.period_steps, max_step=step)
         else:
             self.policy = None
             self.schedule = artefact.gains.to(dtype=dtype, device=device)
@@ -46,17 +50,23 @@ class OnlineController:
     def reset(self, xh0: Optional[torch.Tensor] = None):
         self.k, self.xh, self.u, self.gains = 0, xh0, None, None
 
-    def initial_estimate(self, y: torch.Tensor, v0: Optional[torch.Tensor] = None) -> torch.Tensor:
-        """x̂_0 from the first measurement: measured pose and rate, velocity ``v0`` (or 0), no disturbance."""
+    def initial_estimate(self, y: torch.Tensor, v0: Optional[torch.Tensor] = None,
+                         a0: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """x̂_0 from the first measurement: measured pose and rate, velocity ``v0`` (or 0), no
+        disturbance, and the wrench that holds acceleration ``a0`` (B,3) m/s² world (or hover)."""
         z = y.new_zeros(y.shape[0], 3)
-        return torch.cat((y[:, L.Y_P], z if v0 is None else v0, z, y[:, L.Y_R], y[:, L.Y_W], z), dim=-1)
+        veh = self.art.vehicle
+        ge3 = y.new_tensor((0.0, 0.0, veh.gravity))
+        spec = (ge3 - (z if a0 is None else a0)).norm(dim=-1, keepdim=True)
+        return torch.cat((y[:, L.Y_P], z if v0 is None else v0, z, y[:, L.Y_R], y[:, L.Y_W], z,
+                          veh.mass * spec, z), dim=-1)
 
     @torch.no_grad()
     def step(self, y: torch.Tensor, r: torch.Tensor, task_k: Optional[torch.Tensor] = None) -> torch.Tensor:
         """One tick: measurement ``y`` (B,15), reference sample ``r`` (B,25), task features
         ``task_k`` (B,15) -> command ``u = (f N, τ N·m)`` (B,4)."""
         if self.xh is None:
-            self.xh = self.initial_estimate(y, r[:, L.R_V])
+            self.xh = self.initial_estimate(y, r[:, L.R_V], r[:, L.R_A])
         elif self.u is not None:
             self.xh = self.observer.step(self.xh, self.u, y, self.gains[:, L.G_PSI])
         self.gains = self._gains(y, r, task_k)
@@ -69,7 +79,7 @@ class OnlineController:
         if self.policy is not None:
             if k % self.art.period_steps == 0 or self.gains is None:
                 f = self.art.features(k * self.art.dt, y, self.xh, r, task_k).to(self.dtype)
-                return self.policy(f)
+                return self.source.next_gains(self.gains, f)
             return self.gains
         j = 0 if self.jidx is None else self.jidx[min(k, len(self.jidx) - 1)]
         return self.schedule[j].expand(self.B, -1)

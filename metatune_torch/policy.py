@@ -11,13 +11,17 @@ fixed scales (``FeatureScales``) so that inputs are O(1):
 
 * measurement: position error ``p_m − p_d`` / pos, attitude ``R_m`` (9, unitless), body
   rate ``Ω_m`` / rate;
-* desired state: ``v_d`` / vel, ``a_d`` / acc, yaw / π, ``Ω_d`` / rate;
+* desired state: ``v_d`` / vel, ``a_d`` / acc, ``(sin ψ_d, cos ψ_d)``, ``Ω_d`` / rate;
 * ESO state: ``p̂ − p_d`` / pos, ``v̂ − v_d`` / vel, ``d̂_f`` / force, ``R̂`` (9), ``Ω̂`` / rate,
   ``d̂_τ`` / torque;
 * active segment polynomial (task features ``[p, v, a/2, j/6, s/24]``) without its
   constant term (absolute position says nothing about the task), each order scaled by
-  ``vel, acc, jerk, snap``;
-* time ``t`` / time.
+  ``vel, acc, jerk, snap``.
+
+Nothing grows with flight time or depends on the horizon: no clock, no absolute position,
+yaw through its sine and cosine. A policy trained on short flights therefore sees the
+same kind of input at second 9 of a 10 s flight as at second 1 (tested), and two flights
+in the same state get the same gains whenever they happen.
 """
 from __future__ import annotations
 
@@ -42,19 +46,20 @@ class FeatureScales:
     rate: float = 10.0      # rad/s
     force: float = 10.0     # N
     torque: float = 0.1     # N·m
-    time: float = 10.0      # s
 
 
-N_FEATURES = 15 + 10 + 24 + 12 + 1
+N_FEATURES = 15 + 11 + 24 + 12
 
 
 def metatune_features(t: float, y, xh, r, task_k, scales: FeatureScales = FeatureScales()) -> torch.Tensor:
-    """Policy input (B, 62) from the live loop; see the module docstring."""
+    """Policy input (B, 62) from the live loop; see the module docstring. ``t`` (s) is part
+    of the feature interface (user features may read it) and deliberately unused here."""
     s = scales
     pd, vd = r[:, L.R_P], r[:, L.R_V]
+    yaw = r[:, L.R_YAW]
     parts = [
         (y[:, L.Y_P] - pd) / s.pos, y[:, L.Y_R], y[:, L.Y_W] / s.rate,
-        vd / s.vel, r[:, L.R_A] / s.acc, r[:, L.R_YAW] / torch.pi, r[:, L.R_W] / s.rate,
+        vd / s.vel, r[:, L.R_A] / s.acc, torch.sin(yaw), torch.cos(yaw), r[:, L.R_W] / s.rate,
         (xh[:, L.XH_P] - pd) / s.pos, (xh[:, L.XH_V] - vd) / s.vel, xh[:, L.XH_DF] / s.force, xh[:, L.XH_R],
         xh[:, L.XH_W] / s.rate, xh[:, L.XH_DT] / s.torque,
     ]
@@ -63,7 +68,6 @@ def metatune_features(t: float, y, xh, r, task_k, scales: FeatureScales = Featur
     else:
         q = task_k[:, 3:15]
         parts += [q[:, 0:3] / s.vel, q[:, 3:6] / s.acc, q[:, 6:9] / s.jerk, q[:, 9:12] / s.snap]
-    parts.append(torch.full_like(y[:, :1], t / s.time))
     return torch.cat(parts, dim=-1)
 
 

@@ -46,15 +46,28 @@ def flat_reference(traj: TrajectorySamples, gravity: float = 9.81) -> torch.Tens
     return torch.cat((traj.pos, traj.vel, acc, y0[..., None], W, dW, R.reshape(B, N, 9)), dim=-1)
 
 
-def initial_states(ref: torch.Tensor, mass: float = 1.0, gravity: float = 9.81) -> tuple:
-    """Plant and observer states ``(B,22), (B,24)`` on the reference's first sample:
-    position, velocity, attitude and body rate of the reference, the motors already
-    delivering the flatness thrust ``m |g e3 − a_d|`` (N) and zero torque; the observer
-    starts at the true state with zero disturbance estimate."""
+def initial_states(ref: torch.Tensor, vehicle=None, dt: float = 0.005, params: torch.Tensor = None) -> tuple:
+    """Plant and observer states ``(B,95), (B,28)`` on the reference's first sample.
+
+    Position, velocity, attitude and body rate of the reference; the motors already
+    deliver the flatness thrust ``m |g e3 − a_d|`` (N, with the task's own mass) and zero
+    torque; the delay line holds this same state (the vehicle has flown the reference for
+    a while). ``params`` (B, ``layout.X_PAR_DIM``) are the per-task plant parameters
+    (``dynamics.plant_parameters``); None: the vehicle's own, with one step of latency.
+    The observer starts at the true pose with zero disturbance estimate and the nominal
+    model's hover-on-reference wrench."""
+    from .dynamics import fill_delay_line, plant_parameters
+    from .vehicles import SIH_QUADX
+    vehicle = SIH_QUADX if vehicle is None else vehicle
     r0 = ref[:, 0]
-    ge3 = r0.new_tensor((0.0, 0.0, gravity))
-    f0 = mass * (ge3 - r0[:, L.R_A]).norm(dim=-1, keepdim=True)
+    B = r0.shape[0]
+    if params is None:
+        params = plant_parameters(vehicle, dt, B, delay_steps=1, dtype=ref.dtype, device=ref.device)
+    ge3 = r0.new_tensor((0.0, 0.0, vehicle.gravity))
+    spec = (ge3 - r0[:, L.R_A]).norm(dim=-1, keepdim=True)   # specific thrust, m/s²
     z = torch.zeros_like(r0[:, :3])
-    x0 = torch.cat((r0[:, L.R_P], r0[:, L.R_V], r0[:, L.R_RREF], r0[:, L.R_W], f0, z), dim=-1)
-    xh0 = torch.cat((r0[:, L.R_P], r0[:, L.R_V], z, r0[:, L.R_RREF], r0[:, L.R_W], z), dim=-1)
-    return x0, xh0
+    body = torch.cat((r0[:, L.R_P], r0[:, L.R_V], r0[:, L.R_RREF], r0[:, L.R_W]), dim=-1)
+    x0 = torch.cat((body, params[:, :1] * spec, z, r0.new_zeros(B, L.X_BUF.stop - L.X_BUF.start),
+                    params.to(ref.dtype)), dim=-1)
+    xh0 = torch.cat((r0[:, L.R_P], r0[:, L.R_V], z, r0[:, L.R_RREF], r0[:, L.R_W], z, vehicle.mass * spec, z), dim=-1)
+    return fill_delay_line(x0), xh0

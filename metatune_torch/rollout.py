@@ -59,7 +59,7 @@ def simulate(loop: ClosedLoop, gains: Union[torch.Tensor, PolicyGains], x0, xh0,
         else:
             tk = None if task_features is None else task_features[:, k0]
             f = policy.features(k0 * loop.dt, y.detach(), xh.detach(), ref[:, k0], tk).detach()
-            theta = policy.policy(f)
+            theta = policy.next_gains(thetas[-1] if thetas else None, f)
             feats.append(f)
             thetas.append(theta)
             G = theta[:, None].expand(B, k1 - k0, theta.shape[-1])

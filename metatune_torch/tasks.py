@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Sequence
+from typing import Optional, Sequence
 
 import torch
 
@@ -45,12 +45,86 @@ class SensorNoise:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"noise.{name} must be a finite number >= 0, got {v!r}")
 
-    def sample(self, B, N, generator, dtype, device):
+    def sample(self, B, N, generator, dtype, device, scale=None):
+        """White noise (B, N+1, 9); ``scale`` (B,) multiplies each task's standard deviations."""
         std = torch.tensor((self.pos,) * 3 + (self.att,) * 3 + (self.rate,) * 3, dtype=torch.float64)
         if float(std.max()) == 0:
             return torch.zeros(B, N + 1, 9, dtype=dtype, device=device)
         n = torch.randn(B, N + 1, 9, generator=generator, dtype=torch.float64) * std
+        if scale is not None:
+            n = n * torch.as_tensor(scale, dtype=torch.float64).reshape(B, 1, 1)
         return n.to(dtype=dtype, device=device)
+
+
+def _range(name, value, lo_ok=None, hi_ok=None, integer=False):
+    """A validated ``(lo, hi)`` pair of the randomisation (``lo == hi``: fixed)."""
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"task.randomise.{name} must be a pair [lo, hi], got {value!r}") from None
+    ok = math.isfinite(lo) and math.isfinite(hi) and lo <= hi
+    ok = ok and (lo_ok is None or lo >= lo_ok) and (hi_ok is None or hi <= hi_ok)
+    ok = ok and (not integer or (lo == int(lo) and hi == int(hi)))
+    if not ok:
+        bounds = f"within [{lo_ok}, {hi_ok}]" if hi_ok is not None else f">= {lo_ok}"
+        raise ValueError(f"task.randomise.{name} must be [lo, hi] with lo <= hi{' integers' if integer else ''} "
+                         f"{bounds}, got {list(value)}")
+    return (int(lo), int(hi)) if integer else (lo, hi)
+
+
+@dataclass(frozen=True)
+class DomainRandomisation:
+    """Per-task plant parameters drawn around the vehicle's (uniform in each range).
+
+    mass_rel, inertia_rel   relative change (−0.15, 0.15) = ±15 %; inertia per axis
+    drag_scale              factor on the vehicle's linear drag (N/(m/s))
+    damping_scale           factor on the vehicle's angular damping (N·m/(rad/s))
+    motor_tau               motor time constant, s
+    t_max_rel               relative change of the maximum rotor thrust
+    latency_steps           measurement delay in whole control steps, inclusive
+                            (``layout.MAX_DELAY`` at most; one 5 ms step = the evaluation plant)
+    noise_scale             factor on the sensor noise standard deviations
+
+    ``DomainRandomisation.nominal()`` is the vehicle itself with one step of latency.
+    """
+
+    mass_rel: tuple = (-0.15, 0.15)
+    inertia_rel: tuple = (-0.15, 0.15)
+    drag_scale: tuple = (0.5, 1.5)
+    damping_scale: tuple = (0.5, 1.5)
+    motor_tau: tuple = (0.03, 0.07)
+    t_max_rel: tuple = (-0.1, 0.1)
+    latency_steps: tuple = (0, 2)
+    noise_scale: tuple = (0.5, 1.5)
+
+    def __post_init__(self):
+        from . import layout as L
+        for name, lo, hi in (("mass_rel", -0.9, 10.0), ("inertia_rel", -0.9, 10.0), ("drag_scale", 0.0, None),
+                             ("damping_scale", 0.0, None), ("motor_tau", 0.0, None), ("t_max_rel", -0.9, 10.0),
+                             ("noise_scale", 0.0, None)):
+            object.__setattr__(self, name, _range(name, getattr(self, name), lo, hi))
+        object.__setattr__(self, "latency_steps", _range("latency_steps", self.latency_steps, 0, L.MAX_DELAY,
+                                                         integer=True))
+
+    @classmethod
+    def nominal(cls, vehicle: VehicleParams = SIH_QUADX, latency_steps: int = 1) -> "DomainRandomisation":
+        return cls((0.0, 0.0), (0.0, 0.0), (1.0, 1.0), (1.0, 1.0), (vehicle.motor_tau,) * 2, (0.0, 0.0),
+                   (latency_steps,) * 2, (1.0, 1.0))
+
+    def sample(self, batch: int, vehicle: VehicleParams, dt: float, generator) -> tuple:
+        """``(plant parameters (B, X_PAR_DIM) float64, noise scale (B,))`` for ``batch`` tasks."""
+        from .dynamics import plant_parameters
+        u = lambda r, *s: r[0] + (r[1] - r[0]) * torch.rand(batch, *s, generator=generator,  # noqa: E731
+                                                             dtype=torch.float64)
+        J = torch.tensor(vehicle.inertia, dtype=torch.float64)
+        lo, hi = self.latency_steps
+        delay = torch.randint(lo, hi + 1, (batch,), generator=generator)
+        par = plant_parameters(vehicle, dt, batch, mass=vehicle.mass * (1 + u(self.mass_rel)),
+                               inertia=J * (1 + u(self.inertia_rel, 3)), drag=vehicle.drag * u(self.drag_scale),
+                               angular_damping=vehicle.angular_damping * u(self.damping_scale),
+                               motor_tau=u(self.motor_tau), t_max=vehicle.max_rotor_thrust * (1 + u(self.t_max_rel)),
+                               delay_steps=delay, dtype=torch.float64)
+        return par, u(self.noise_scale)
 
 
 @dataclass
@@ -109,9 +183,11 @@ def _cat_samples(parts: Sequence[TrajectorySamples]) -> TrajectorySamples:
 def make_tasks(kinds: Sequence[str], speeds, winds: Sequence[WindProfile], n_steps: int, dt: float = 0.005,
                noise: SensorNoise = SensorNoise(), seed: int = 0, dtype=torch.float64, device=None,
                min_snap_waypoints: int = 5, size: float = 2.0, altitude: float = 2.0,
-               vehicle: VehicleParams = SIH_QUADX) -> TaskBatch:
+               vehicle: VehicleParams = SIH_QUADX, randomise: "DomainRandomisation" = None) -> TaskBatch:
     """Build the tasks ``kinds[i]`` at ``speeds[i]`` (m/s) in wind ``winds[i]``, deterministically
-    from ``seed``; ``vehicle`` sets the initial motor thrust (the flight starts on the reference)."""
+    from ``seed``. The training plant of each task is ``vehicle`` with parameters drawn by
+    ``randomise`` (None: the vehicle itself, one step of latency); the flight starts on the
+    reference with the motors delivering its thrust."""
     B = len(kinds)
     speeds = torch.as_tensor(speeds, dtype=torch.float64).reshape(-1)
     if speeds.numel() == 1:
@@ -137,10 +213,12 @@ def make_tasks(kinds: Sequence[str], speeds, winds: Sequence[WindProfile], n_ste
     traj = _cat_samples(parts)
     traj = TrajectorySamples(*(getattr(traj, n)[inv] for n in ("pos", "vel", "acc", "jerk", "snap", "yaw",
                                                                  "yaw_rate", "yaw_acc", "coeffs")))
-    ref = flat_reference(traj)
-    x0, xh0 = initial_states(ref, vehicle.mass, vehicle.gravity)
+    ref = flat_reference(traj, vehicle.gravity)
+    rnd = DomainRandomisation.nominal(vehicle) if randomise is None else randomise
+    par, noise_scale = rnd.sample(B, vehicle, dt, gen)
+    x0, xh0 = initial_states(ref, vehicle, dt, par)
     dist = sample_disturbance(list(winds), n_steps, dt, generator=gen, dtype=torch.float64)
-    n = noise.sample(B, n_steps, gen, torch.float64, None)
+    n = noise.sample(B, n_steps, gen, torch.float64, None, scale=noise_scale)
     mv = lambda t: t.to(dtype=dtype, device=device)  # noqa: E731
     return TaskBatch(ref=mv(ref), dist=mv(dist), noise=mv(n), x0=mv(x0), xh0=mv(xh0),
                      task_features=mv(taylor_features(traj)), kinds=tuple(kinds), speeds=speeds.to(device=device),
@@ -178,6 +256,7 @@ class TaskDistribution:
     duration: float = 5.0
     dt: float = 0.005
     noise: SensorNoise = field(default_factory=SensorNoise)
+    randomise: Optional[DomainRandomisation] = field(default_factory=DomainRandomisation)
 
     def __post_init__(self):
         object.__setattr__(self, "kinds", tuple(self.kinds))
@@ -197,6 +276,8 @@ class TaskDistribution:
             raise ValueError(f"task.duration ({self.duration} s) and task.dt ({self.dt} s) must be > 0, duration >= dt")
         if isinstance(self.noise, dict):
             object.__setattr__(self, "noise", SensorNoise(**self.noise))
+        if isinstance(self.randomise, dict):
+            object.__setattr__(self, "randomise", DomainRandomisation(**self.randomise))
 
     @property
     def n_steps(self) -> int:
@@ -214,4 +295,4 @@ class TaskDistribution:
         winds = [WindProfile(force=float(self.force * a), torque=float(self.torque * b), gust_count=self.gusts,
                              gust_force=self.gust_force, gust_torque=self.gust_torque) for a, b in u.tolist()]
         return make_tasks(kinds, speeds, winds, self.n_steps, self.dt, self.noise, seed=seed * 7919 + 1,
-                          dtype=dtype, device=device, vehicle=vehicle)
+                          dtype=dtype, device=device, vehicle=vehicle, randomise=self.randomise)

@@ -11,10 +11,12 @@ from metatune_torch.policy import GainPolicy, metatune_features
 from metatune_torch.rollout import autograd_loss
 
 
-def make_policy(seed=0):
+def make_policy(seed=0, rate_limit=0.02):
+    """A policy source with the rate limiter on (small enough to bind: the limiter is part of
+    the map the gradient goes through)."""
     torch.manual_seed(seed)
     pol = GainPolicy(init_scale=0.05).double()
-    return PolicyGains(pol, metatune_features, period_steps=10)
+    return PolicyGains(pol, metatune_features, period_steps=10, max_step=rate_limit * pol.span.double())
 
 
 def test_policy_gradient_equals_autograd_with_detached_features(loop):
@@ -28,6 +30,10 @@ def test_policy_gradient_equals_autograd_with_detached_features(loop):
     assert not ro.crashed.any()
     assert ro.gains.shape == (3, 10, 18)  # ceil(95 / 10) intervals
     assert ro.gains.std(1).max() > 0  # the policy really varies the gains over time
+    step = (ro.gains[:, 1:] - ro.gains[:, :-1]).abs()
+    assert (step <= src.max_step + 1e-12).all()  # the rate limit holds
+    raw = src.policy(ro.features.reshape(-1, ro.features.shape[-1])).reshape(ro.gains.shape)
+    assert (raw - ro.gains).abs().max() > 1e-3 * src.max_step.min()  # ... and it binds
     assert torch.allclose(la, lb, rtol=1e-12, atol=0)
     for a, b in zip(ga, gb):
         assert ((a - b).abs().max() / b.abs().max()) < 1e-9
@@ -68,3 +74,15 @@ def test_policy_gains_stay_in_bounds(loop):
     _, ro = adjoint_loss(loop, src, x0, xh0, ref, dist, noise)
     lo, hi = src.policy.bounds.tensors(ro.gains)
     assert (ro.gains >= lo).all() and (ro.gains <= hi).all()
+
+
+def test_rate_limiter_stays_between_previous_and_target():
+    """Θ_j moves toward η_j by at most ρ and never past it, so bounded gains stay bounded."""
+    from metatune_torch.gain_sources import rate_limited
+    g = torch.Generator().manual_seed(0)
+    prev, target = torch.rand(1000, 18, generator=g, dtype=torch.float64), 10 * torch.randn(1000, 18, generator=g, dtype=torch.float64)
+    rho = 0.1 + torch.rand(18, generator=g, dtype=torch.float64)
+    out = rate_limited(prev, target, rho)
+    assert ((out - prev).abs() <= rho).all()
+    lo, hi = torch.minimum(prev, target), torch.maximum(prev, target)
+    assert ((out >= lo) & (out <= hi)).all()

@@ -13,3 +13,12 @@ noise:                 # sensor noise std
   pos: 0.005           # m
   att: 0.002           # rad
   rate: 0.01           # rad/s
+randomise:             # per-task training plant around the vehicle (tasks.DomainRandomisation); null: the vehicle
+  mass_rel: [-0.15, 0.15]      # relative mass change
+  inertia_rel: [-0.15, 0.15]   # relative inertia change, per axis
+  drag_scale: [0.5, 1.5]       # factor on vehicle.drag
+  damping_scale: [0.5, 1.5]    # factor on vehicle.angular_damping
+  motor_tau: [0.03, 0.07]      # s, motor time constant
+  t_max_rel: [-0.1, 0.1]       # relative change of max rotor thrust
+  latency_steps: [0, 2]        # measurement delay, control steps (5 ms each), inclusive
+  noise_scale: [0.5, 1.5]      # factor on the sensor noise std

@@ -11,6 +11,7 @@ from hydra.utils import instantiate as _hydra_instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from ..closed_loop import ClosedLoop
+from ..controller import ControllerLimits
 from ..gains import GainBounds
 from ..observer import ESOShape
 from ..tasks import SensorNoise
@@ -56,7 +57,8 @@ def build_trainer(cfg: DictConfig, out_dir: str) -> Trainer:
     weights = instantiate(cfg.loss)
     if cfg.mode == "dt_base":
         weights = weights.without_observer_terms()
-    loop = ClosedLoop.default(vehicle, float(cfg.dt), weights, ESOShape(**cfg.eso))
+    limits = None if cfg.controller is None else ControllerLimits(**OmegaConf.to_container(cfg.controller))
+    loop = ClosedLoop.default(vehicle, float(cfg.dt), weights, ESOShape(**cfg.eso), limits=limits)
     task_cfg = OmegaConf.to_container(cfg.task, resolve=True)
     task_cfg["noise"] = SensorNoise(**task_cfg["noise"])
     task_cfg["kinds"] = tuple(task_cfg["kinds"])
@@ -69,7 +71,7 @@ def build_trainer(cfg: DictConfig, out_dir: str) -> Trainer:
     torch.manual_seed(int(cfg.seed))  # the policy's initial weights
     if cfg.mode == "metatune":
         tunable = PolicyTunable(bounds, hidden=int(cfg.policy.hidden), period_steps=period,
-                                init_scale=float(cfg.policy.init_scale))
+                                init_scale=float(cfg.policy.init_scale), rate_limit=float(cfg.policy.rate_limit))
     elif cfg.mode in ("adj_adaptive", "dt_adaptive_history", "dt_adaptive_ctg"):
         if n_steps % period:
             raise ValueError(f"task.duration must be a whole number of policy periods for mode={cfg.mode} "

@@ -52,16 +52,27 @@ class BoundedGains(nn.Module):
 
 
 class PolicyTunable(nn.Module):
-    """The MetaTune policy and how it is called inside the loop."""
+    """The MetaTune policy and how it is called inside the loop. ``rate_limit``: the largest
+    change of a gain per policy update, as a fraction of its bound span (0 = no limit)."""
 
     def __init__(self, bounds: GainBounds, hidden: int = 128, period_steps: int = 10, init_scale: float = 0.01,
-                 init_gains=DEFAULT_GAINS, scales: FeatureScales = FeatureScales()):
+                 init_gains=DEFAULT_GAINS, scales: FeatureScales = FeatureScales(), rate_limit: float = 0.05):
         super().__init__()
+        if not (isinstance(hidden, int) and hidden >= 1):
+            raise ValueError(f"policy.hidden must be an integer >= 1, got {hidden!r}")
+        if not (isinstance(rate_limit, (int, float)) and 0 <= rate_limit <= 1):
+            raise ValueError(f"policy.rate_limit must lie in [0, 1] (fraction of a gain's span per update), "
+                             f"got {rate_limit!r}")
         self.policy = GainPolicy(bounds=bounds, hidden=hidden, init_gains=init_gains, init_scale=init_scale)
-        self.period_steps, self.scales = int(period_steps), scales
+        self.period_steps, self.scales, self.rate_limit = int(period_steps), scales, float(rate_limit)
 
     def features(self, t, y, xh, r, task_k):
         return metatune_features(t, y, xh, r, task_k, self.scales)
 
     def source(self, batch: int, n_steps: int):
-        return PolicyGains(self.policy, self.features, self.period_steps)
+        return PolicyGains(self.policy, self.features, self.period_steps, max_step=max_step(self.policy, self.rate_limit))
+
+
+def max_step(policy: GainPolicy, rate_limit: float):
+    """Per-gain rate limit (18,) in gain units per update, or None for ``rate_limit == 0``."""
+    return None if rate_limit == 0 else rate_limit * policy.span
