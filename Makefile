@@ -1,5 +1,5 @@
 # The two commands a newcomer needs (README):
-#   make train   install into .venv, run a short MetaTune training on the embedded default and evaluate it
+#   make train   install into .venv, train a tuned fixed-gain baseline and a MetaTune policy, evaluate both
 #   make test    install into .venv and run the test suite
 # torch is pinned to the CPU build here; GPU users see README "Running on a GPU".
 PYTHON ?= python3
@@ -7,7 +7,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 TORCH  ?= torch==2.13.0
 
-.PHONY: install test train bench clean
+.PHONY: install test train paper clean
 
 $(VENV)/.installed: setup.py
 	$(PYTHON) -m venv $(VENV)
@@ -21,13 +21,27 @@ install: $(VENV)/.installed
 test: install
 	$(PY) -m pytest -q tests
 
-# the main job on the embedded default: a short MetaTune training, then the Table II grid
-# (one seed, 5 s flights) for the trained policy against the default gains on the
-# higher-fidelity evaluation plant. Outputs under outputs/quick/.
+# the main job on the embedded default, the paper's protocol in small: an adj_fixed baseline
+# and a MetaTune policy trained on the same task distribution (the training model with
+# latency, rotor limits, drag and domain randomisation), then the Table II grid (one seed,
+# 10 s flights) of the policy against that tuned baseline on the higher-fidelity
+# evaluation plant, which neither saw. Outputs under outputs/quick/ (replaced on a rerun).
 RUN ?= outputs/quick
 train: install
-	$(PY) train.py experiment=quick hydra.run.dir=$(RUN)/train
-	$(PY) evaluate.py policy=$(RUN)/train/artefact.pt grid.seeds=1 grid.duration=5 hydra.run.dir=$(RUN)/eval
+	$(PY) train.py experiment=quick_fixed trainer.overwrite=true hydra.run.dir=$(RUN)/baseline
+	$(PY) train.py experiment=quick trainer.overwrite=true policy.init_from=$(RUN)/baseline/artefact.pt \
+		hydra.run.dir=$(RUN)/policy
+	$(PY) evaluate.py baseline=$(RUN)/baseline/artefact.pt policy=$(RUN)/policy/artefact.pt grid.seeds=1 \
+		hydra.run.dir=$(RUN)/eval
+
+# the full result (experiment=paper): both trainings, then the full grid with 3 seeds
+PAPER ?= outputs/paper
+paper: install
+	$(PY) train.py experiment=paper_fixed trainer.overwrite=true hydra.run.dir=$(PAPER)/baseline
+	$(PY) train.py experiment=paper trainer.overwrite=true policy.init_from=$(PAPER)/baseline/artefact.pt \
+		hydra.run.dir=$(PAPER)/policy
+	$(PY) evaluate.py baseline=$(PAPER)/baseline/artefact.pt policy=$(PAPER)/policy/artefact.pt \
+		hydra.run.dir=$(PAPER)/eval
 
 clean:
 	rm -rf $(VENV) outputs multirun

@@ -111,7 +111,7 @@ def closed_loop_step_vjp(loop: ClosedLoop, x, xh, u, y_next, x_next, r, d, n_nex
 class Rollout:
     """A closed-loop rollout (no autograd graph). Shapes: B tasks, N steps, J intervals.
 
-    x (B,N+1,18), xh (B,N+1,24), u (B,N,4), y (B,N+1,15) (``y[:,0]`` measures x_0),
+    x (B,N+1,95), xh (B,N+1,28), u (B,N,4), y (B,N+1,15) (``y[:,0]`` measures x_0),
     ell (B,N), loss (B,) = mean over steps of ell, gains (B,J,18) the schedule applied,
     features (B,J,F) or None (policy inputs), crashed (B,) bool, crash_step (B,) long
     (first step flagged, N if none). The per-step series are stored time-major (a

@@ -1,15 +1,15 @@
 """Forward sensitivity of the closed loop: the DiffTune-style baselines (paper §III-B, §IV-A).
 
-The augmented state ``z = [x (18), x̂ (24)]`` (42 numbers, layouts in ``layout.py``)
+The augmented state ``z = [x (95), x̂ (28)]`` (123 numbers, layouts in ``layout.py``)
 evolves by the one step of :func:`~metatune_torch.closed_loop.closed_loop_step`,
-``z_{k+1} = F(z_k, Θ_{j(k)})``. Forward sensitivity carries ``S_k = ∂z_k/∂Θ`` (42 × P,
+``z_{k+1} = F(z_k, Θ_{j(k)})``. Forward sensitivity carries ``S_k = ∂z_k/∂Θ`` (123 × P,
 P tangent columns) along the rollout::
 
-    S_{k+1} = A_k S_k + B_k,        A_k = ∂F/∂z_k (42×42),   B_k = ∂F/∂Θ (42×18)
+    S_{k+1} = A_k S_k + B_k,        A_k = ∂F/∂z_k (123×123),   B_k = ∂F/∂Θ (123×18)
     dL/dΘ   = (1/N) Σ_k  ∂ℓ_k/∂z_k S_k + ∂ℓ_k/∂Θ            (ℓ_k reads Θ through u_k = h(x̂_k; θ))
 
 Each step's Jacobians come from the modules' hand-written ``vjp`` (the same products the
-adjoint uses; ``torch.func.vjp`` of ``step`` for a module without one), applied to the 42
+adjoint uses; ``torch.func.vjp`` of ``step`` for a module without one), applied to the 123
 unit cotangents of ``z_{k+1}`` at once, plus the controller's 4 rows ``∂u_k/∂(x̂_k, θ)``
 and the loss row ``∂ℓ_k/∂(z_k, Θ)`` — see :func:`step_jacobians`. Chosen by measurement
 (shared 2-core CPU, one thread, float64, 18 columns): ``torch.func.vmap`` over the tangent
@@ -78,17 +78,17 @@ from .gain_sources import schedule_index, validate_schedule
 from .rollout import validate_inputs
 
 VARIANTS = ("dt_base", "dt_fixed", "dt_adaptive_history", "dt_adaptive_ctg")
-Z_DIM = L.X_DIM + L.XH_DIM  # 42
+Z_DIM = L.X_DIM + L.XH_DIM  # 123
 
 
 class StepJacobians(NamedTuple):
     """Jacobians of one control step at ``(z_k, Θ)``, batched over B tasks.
 
-    A      (B,42,42)  ∂z_{k+1}/∂z_k (rotation blocks w.r.t. the 9 raw matrix entries)
-    B      (B,42,18)  ∂z_{k+1}/∂Θ
-    du_dz  (B,4,42)   ∂u_k/∂z_k   (zero in the x columns: the controller reads x̂ only)
+    A      (B,123,123)  ∂z_{k+1}/∂z_k (rotation blocks w.r.t. the 9 raw matrix entries)
+    B      (B,123,18)  ∂z_{k+1}/∂Θ
+    du_dz  (B,4,123)   ∂u_k/∂z_k   (zero in the x columns: the controller reads x̂ only)
     du_dth (B,4,18)   ∂u_k/∂Θ     (zero in the ψ columns)
-    dl_dz  (B,42)     dℓ_k/dz_k, total (through u_k as well)
+    dl_dz  (B,123)     dℓ_k/dz_k, total (through u_k as well)
     dl_dth (B,18)     dℓ_k/dΘ, total (through u_k; zero in the ψ columns)
     """
 
@@ -108,8 +108,8 @@ def _rows(t: torch.Tensor, R: int) -> torch.Tensor:
 def step_jacobians(loop: ClosedLoop, x, xh, u, y_next, x_next, r, d, n_next, gains) -> StepJacobians:
     """The Jacobians of step k (see :class:`StepJacobians`) from its stored values.
 
-    Inputs as :func:`closed_loop_step` takes and returns them: ``x`` (B,18), ``xh`` (B,24),
-    ``u`` (B,4), ``y_next`` (B,15), ``x_next`` (B,18), ``r`` (B,25), ``d`` (B,6),
+    Inputs as :func:`closed_loop_step` takes and returns them: ``x`` (B,95), ``xh`` (B,28),
+    ``u`` (B,4), ``y_next`` (B,15), ``x_next`` (B,95), ``r`` (B,25), ``d`` (B,6),
     ``n_next`` (B,9), ``gains`` (B,18). Rows of a Jacobian are transposed-Jacobian products
     with unit cotangents, so each module's ``vjp`` runs once on a batch of B·(rows).
     """
@@ -132,7 +132,7 @@ def step_jacobians(loop: ClosedLoop, x, xh, u, y_next, x_next, r, d, n_next, gai
     gx_f, gu_f, _ = f_vjp(_rows(x, Z_DIM), _rows(u, Z_DIM), _rows(d, Z_DIM), G_x)
     gx_l, gxh_l, gu_l, _, _ = l_vjp(x, xh, u, r, d, x.new_ones(B_))
 
-    # one controller call serves the 42 state rows, the 4 rows of ∂u/∂(x̂, θ) and the loss row
+    # one controller call serves the 123 state rows, the 4 rows of ∂u/∂(x̂, θ) and the loss row
     gu_z = gu_f.reshape(B_, Z_DIM, 4)
     gu_z = torch.cat((gu_z[:, :nx], gu_z[:, nx:] + gu_o.reshape(B_, nxh, 4)), dim=1)
     gu = torch.cat((gu_z, torch.eye(4, dtype=dtype, device=dev).expand(B_, 4, 4), gu_l[:, None]), dim=1)
@@ -182,7 +182,7 @@ class SensitivityResult(NamedTuple):
 
 @dataclass
 class _Pass:
-    """Sensitivity state of one forward pass: ``S`` (B,42,P) w.r.t. the P chosen gain columns
+    """Sensitivity state of one forward pass: ``S`` (B,123,P) w.r.t. the P chosen gain columns
     of one interval, and that interval's accumulated gradient and Gauss–Newton block."""
 
     S: torch.Tensor

@@ -50,6 +50,25 @@ def _device(name: str) -> torch.device:
     return dev
 
 
+def _init_gains(path, bounds: GainBounds):
+    """Where the policy starts: the fixed gains of an artefact (e.g. the adj_fixed baseline
+    trained on the same tasks, so that meta-training starts from the tuned baseline and
+    only has to learn what adapting adds), or the default gains."""
+    from ..gains import DEFAULT_GAINS
+    if path is None:
+        return DEFAULT_GAINS
+    from ..artefact import load_artefact
+    art = load_artefact(str(path))
+    if art.gains is None or art.gains.shape[0] != 1:
+        raise ValueError(f"policy.init_from: {path!r} must hold fixed gains (an adj_fixed artefact), "
+                         f"got mode={art.mode!r}")
+    g = art.gains[0]
+    lo, hi = torch.tensor(bounds.lo, dtype=g.dtype), torch.tensor(bounds.hi, dtype=g.dtype)
+    # a sigmoid-bounded gain cannot start exactly on its bound: keep it a hair inside
+    eps = 1e-4 * (hi - lo)
+    return tuple(torch.minimum(torch.maximum(g, lo + eps), hi - eps).tolist())
+
+
 def build_trainer(cfg: DictConfig, out_dir: str) -> Trainer:
     if cfg.mode not in MODES:
         raise ValueError(f"mode must be one of {list(MODES)}, got {cfg.mode!r}")
@@ -71,7 +90,8 @@ def build_trainer(cfg: DictConfig, out_dir: str) -> Trainer:
     torch.manual_seed(int(cfg.seed))  # the policy's initial weights
     if cfg.mode == "metatune":
         tunable = PolicyTunable(bounds, hidden=int(cfg.policy.hidden), period_steps=period,
-                                init_scale=float(cfg.policy.init_scale), rate_limit=float(cfg.policy.rate_limit))
+                                init_scale=float(cfg.policy.init_scale), rate_limit=float(cfg.policy.rate_limit),
+                                init_gains=_init_gains(cfg.policy.get("init_from"), bounds))
     elif cfg.mode in ("adj_adaptive", "dt_adaptive_history", "dt_adaptive_ctg"):
         if n_steps % period:
             raise ValueError(f"task.duration must be a whole number of policy periods for mode={cfg.mode} "
