@@ -1,15 +1,16 @@
 # @package _global_
-# a short MetaTune run on the embedded default (README's main command): ~1-2 min on 2 cores
+# the short MetaTune run of `make train` (README's main command); with
+# policy.init_from=<quick_fixed artefact> it starts from the tuned baseline
+defaults:
+  - override /task: quick
 mode: metatune
-task:
-  duration: 2.0
-  kinds: [circle_2d, figure8, min_snap]
 trainer:
-  steps: 30
-  batch: 8
+  steps: 40
+  batch: 16
   val_every: 10
-  val_batch: 8
+  val_batch: 16
   checkpoint_every: 10
-  figures_every: 30
+  figures_every: 40
+  path: compiled
 optimizer:
   lr: 3.0e-3
