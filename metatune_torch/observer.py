@@ -1,19 +1,38 @@
 """Observer ``o``: nonlinear extended state observer (ESO) on SE(3), 6 gains.
 
-Predict with the model, correct with the new measurement ``y_{k+1}`` (so the map has
-the paper's form ``x̂⁺ = o(x̂, u, y⁺; ψ)``). Translational part, world frame::
+Predict with a nominal model of the vehicle, correct with the new measurement ``y_{k+1}``
+(so the map has the paper's form ``x̂⁺ = o(x̂, u, y⁺; ψ)``). The estimate ``x̂`` (28, see
+``layout.py``) is ``(p̂, v̂, d̂_f, R̂, Ω̂, d̂_τ, û)``.
+
+Nominal model (from ``VehicleParams``, not tuned): mass ``m`` (kg), inertia ``J`` (kg·m²),
+linear drag ``c_v = vehicle.drag`` (N/(m/s), force ``−c_v v``, world), angular damping
+``c_W = vehicle.angular_damping`` (N·m/(rad/s), torque ``−c_W Ω``, body) and the motor lag
+per control step ``a_n = 1 − exp(−dt/vehicle.motor_tau)`` (``a_n = 1``, no lag, when
+``motor_lag=False`` or ``motor_tau = 0``). The commanded wrench ``u = (f, τ)`` (N, N·m) is
+passed through that lag first, like the plant's actuated wrench::
+
+    û⁺  = û + a_n (u − û),   (f̂, τ̂) = û⁺          (the wrench acting over the step)
+
+Translational part, world frame NED::
 
     e_p  = p̂ + dt v̂ − p_m                          (prediction error, m)
     p̂⁺  = p̂ + dt (v̂ − β1 e_p)
-    v̂⁺  = v̂ + dt (g e3 − f R̂ e3 / m + d̂_f / m − β2 fal(e_p, α1))
-    d̂_f⁺ = d̂_f − dt m β3 fal(e_p, α2)
+    v̂⁺  = v̂ + dt (g e3 − f̂ R̂ e3 / m − c_v v̂ / m + d̂_f / m − β2 fal(e_p, α1))
+    d̂_f⁺ = d̂_f − dt m β3 fal(e_p, α2)              (N)
 
-Rotational part, analogous on SO(3), body frame::
+Rotational part, analogous on SO(3), body frame FRD::
 
     e_R  = ½ vee(R_mᵀ R̄ − R̄ᵀ R_m),  R̄ = R̂ exp(dt Ω̂^)   (prediction error, rad)
     R̂⁺  = R̂ exp(dt (Ω̂ − β4 e_R)^)
-    Ω̂⁺  = Ω̂ + dt (J⁻¹(τ + d̂_τ − Ω̂ × JΩ̂) − β5 fal(e_R, α1))
-    d̂_τ⁺ = d̂_τ − dt β6 J fal(e_R, α2)
+    Ω̂⁺  = Ω̂ + dt (J⁻¹(τ̂ + d̂_τ − Ω̂ × JΩ̂ − c_W Ω̂) − β5 fal(e_R, α1))
+    d̂_τ⁺ = d̂_τ − dt β6 J fal(e_R, α2)              (N·m)
+
+Why the nominal drag and lag: on the evaluation plant the drag force ``−c_v v`` turns with
+the velocity, and an ESO that must learn it as a "disturbance" lags it by its bandwidth;
+measured there, that lag was most of the tracking error. With the known drag, damping and
+motor lag in the prediction, ``d̂_f`` and ``d̂_τ`` estimate only what the nominal model does
+not explain (mass/parameter error, wind, ...), and the estimate of the wrench actually
+acting (``û``) is what the plant's rotors deliver rather than the instantaneous command.
 
 ``fal(e, α) = e ((e² + δ²)/δ²)^((α−1)/2)`` is a smooth surrogate of Han's fal, scaled to
 unit slope at ``e = 0``: small errors see the linear ESO (poles set by β, see
@@ -23,6 +42,7 @@ channel, the rotational channel is driven by its lowest-order measurement.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -57,14 +77,23 @@ def fal(e: torch.Tensor, alpha: float, delta: float) -> torch.Tensor:
 
 
 class ExtendedStateObserver:
-    """Observer role: ``step(xh, u, y, psi) -> xh⁺``, ``(B,24),(B,4),(B,15),(B,6) -> (B,24)``,
-    and its transposed Jacobian ``vjp``."""
+    """Observer role: ``step(xh, u, y, psi) -> xh⁺``, ``(B,28),(B,4),(B,15),(B,6) -> (B,28)``,
+    and its transposed Jacobian ``vjp``.
 
-    def __init__(self, vehicle: VehicleParams, dt: float, shape: ESOShape = ESOShape()):
+    ``motor_lag``: whether the nominal model lags the commanded wrench with the vehicle's
+    ``motor_tau`` (``a_n < 1``) or takes it as acting at once (``a_n = 1``; then ``û⁺ = u``).
+    """
+
+    def __init__(self, vehicle: VehicleParams, dt: float, shape: ESOShape = ESOShape(),
+                 motor_lag: bool = True):
         if not dt > 0:
             raise ValueError(f"dt must be > 0 s, got {dt}")
-        self.vehicle, self.dt, self.shape = vehicle, float(dt), shape
+        self.vehicle, self.dt, self.shape, self.motor_lag = vehicle, float(dt), shape, bool(motor_lag)
         self.m, self.g, self.J = vehicle.mass, vehicle.gravity, vehicle.inertia
+        self.c_v, self.c_W = float(vehicle.drag), float(vehicle.angular_damping)
+        tau_m = float(vehicle.motor_tau)
+        # lag per step (dimensionless): 1 − exp(−dt/τ_m), written with expm1 for small dt/τ_m
+        self.a_n = -math.expm1(-self.dt / tau_m) if (self.motor_lag and tau_m > 0) else 1.0
         self._cache = {}
 
     def _consts(self, like):
@@ -98,11 +127,14 @@ class ExtendedStateObserver:
         evaluation serves both channels; ``q = (e/δ)²`` and ``s_i = (1 + q)^((α_i−1)/2)``
         give ``fal(e, α_i) = e s_i`` here and its slope in ``vjp`` without a second power.
         """
-        dt, m, s = self.dt, self.m, self.shape
+        dt, m, s, a_n = self.dt, self.m, self.shape, self.a_n
         J, ge3, delta, _ = self._consts(xh)
         p, v, df = xh[:, L.XH_P], xh[:, L.XH_V], xh[:, L.XH_DF]
         R, W, dtau = L.mat(xh[:, L.XH_R]), xh[:, L.XH_W], xh[:, L.XH_DT]
-        f, tau = u[:, L.U_F], u[:, L.U_TAU]
+        uh = xh[:, L.XH_U]
+        # nominal motor lag: the wrench over the step (lerp is exact at a_n = 1: û⁺ = u)
+        uh_n = torch.lerp(uh, u, a_n)
+        f, tau = uh_n[:, L.U_F], uh_n[:, L.U_TAU]
         R_m = L.mat(y[:, L.Y_R])
         b1, b2, b3, b4, b5, b6 = psi.unbind(-1)
         col = lambda t: t[:, None]  # noqa: E731
@@ -123,12 +155,13 @@ class ExtendedStateObserver:
             return None, saved
         fal1, fal2 = e * s1, e * s2
         p_n = p + dt * (v - col(b1) * e_p)
-        v_n = v + dt * (ge3 - f * R[:, :, 2] / m + df / m - col(b2) * fal1[:, :3])
+        v_n = v + dt * (ge3 + (df - f * R[:, :, 2] - self.c_v * v) / m - col(b2) * fal1[:, :3])
         df_n = df - dt * m * col(b3) * fal2[:, :3]
         R_n = R @ E2
-        W_n = W + dt * ((tau + dtau - torch.cross(W, J * W, dim=-1)) / J - col(b5) * fal1[:, 3:])
+        W_n = W + dt * ((tau + dtau - torch.cross(W, J * W, dim=-1) - self.c_W * W) / J
+                        - col(b5) * fal1[:, 3:])
         dtau_n = dtau - dt * col(b6) * J * fal2[:, 3:]
-        out = torch.cat((p_n, v_n, df_n, R_n.reshape(-1, 9), W_n, dtau_n), dim=-1)
+        out = torch.cat((p_n, v_n, df_n, R_n.reshape(-1, 9), W_n, dtau_n, uh_n), dim=-1)
         return out, saved
 
     def step(self, xh, u, y, psi):
@@ -137,14 +170,14 @@ class ExtendedStateObserver:
     def vjp(self, xh, u, y, psi, g_out):
         """Transposed Jacobian of :meth:`step`: ``(g_xh, g_u, g_y, g_psi)`` given ``g_out = dL/dx̂⁺``.
 
-        Shapes ``(B,24), (B,4), (B,15), (B,6), (B,24) -> (B,24), (B,4), (B,15), (B,6)``. Each
+        Shapes ``(B,28), (B,4), (B,15), (B,6), (B,28) -> (B,28), (B,4), (B,15), (B,6)``. Each
         gradient uses the layout, frames and units of the quantity it is taken with respect
         to (``L`` per unit of it); ``dL/dR̂`` and ``dL/dR_m`` are w.r.t. the 9 raw matrix
         entries (ambient, not tangent vectors), matching autograd through ``step``. The
         measured body rate ``y[12:15]`` does not enter the map, so its gradient is zero.
         Analytic: the forward intermediates are recomputed, not taken from a tape.
         """
-        dt, m, s = self.dt, self.m, self.shape
+        dt, m, s, a_n = self.dt, self.m, self.shape, self.a_n
         J, _, _, scale = self._consts(xh)
         B = xh.shape[0]
         _, (R, W, f, R_m, dtW, E1, R_bar, e, q, s1, s2, phi, E2) = self._forward(xh, u, y, psi, with_output=False)
@@ -177,10 +210,13 @@ class ExtendedStateObserver:
         h = (dt / J) * gWn
         # d(Ω × JΩ) = −(JΩ)^ dΩ + Ω^ J dΩ, whose transpose maps h to JΩ × h − J (Ω × h)
         cr = torch.linalg.cross(torch.stack((J * W, W), dim=1), h[:, None, :].expand(-1, 2, -1))
-        gW = gWn + dt * (g_phi + g_dtW) - cr[:, 0] + J * cr[:, 1]
-        g_xh = torch.cat((gp + g_ep, gv + dt * (gp + g_ep), gdf + (dt / m) * gv,
-                          gR.reshape(B, 9), gW, gdt + h), dim=-1)
+        gW = gWn + dt * (g_phi + g_dtW) - cr[:, 0] + J * cr[:, 1] - self.c_W * h
+        # û⁺ = (f̂, τ̂) is an output itself and drives v̂⁺ (−dt f̂ R̂e3/m) and Ω̂⁺ (dt J⁻¹ τ̂)
         g_f = -(dt / m) * (gv * R[:, :, 2]).sum(-1, keepdim=True)
-        g_u = torch.cat((g_f, h), dim=-1)
+        g_uh_n = g_out[:, L.XH_U] + torch.cat((g_f, h), dim=-1)
+        g_xh = torch.cat((gp + g_ep, gv + dt * (gp + g_ep) - (dt * self.c_v / m) * gv,
+                          gdf + (dt / m) * gv, gR.reshape(B, 9), gW, gdt + h,
+                          (1 - a_n) * g_uh_n), dim=-1)
+        g_u = a_n * g_uh_n
         g_y = torch.cat((-g_ep, g_Rm.reshape(B, 9), torch.zeros_like(gW)), dim=-1)
         return g_xh, g_u, g_y, g_psi

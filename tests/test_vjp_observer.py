@@ -1,6 +1,7 @@
 """Hand-written VJP of the ESO (``ExtendedStateObserver.vjp``) against autograd and finite differences."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -31,6 +32,7 @@ def _inputs(obs, case, seed=0):
     R = exp_so3(rnd(B, 3))
     W, dtau = 2.0 * rnd(B, 3), 0.05 * rnd(B, 3)
     u = torch.cat((m * g + rnd(B, 1), 0.05 * rnd(B, 3)), dim=-1)
+    uh = torch.cat((m * g + rnd(B, 1), 0.05 * rnd(B, 3)), dim=-1)   # lagged wrench ≠ command
     err_p, err_R = 0.02 * rnd(B, 3), 0.02 * rnd(B, 3)   # around δ = 0.05
     R_m = None
     if case == "linear_zone":
@@ -49,6 +51,7 @@ def _inputs(obs, case, seed=0):
         v, df, dtau = (torch.zeros(B, 3, dtype=F64) for _ in range(3))
         R, W = torch.eye(3, dtype=F64).expand(B, 3, 3).clone(), torch.zeros(B, 3, dtype=F64)
         u = torch.cat((torch.full((B, 1), m * g, dtype=F64), torch.zeros(B, 3, dtype=F64)), dim=-1)
+        uh = u.clone()
         err_p, err_R = torch.zeros(B, 3, dtype=F64), None
     elif case in ("yaw_plus_pi", "yaw_minus_pi"):
         # estimate at yaw ±π, measurement at yaw ∓π: the same attitude reached from either side
@@ -58,9 +61,12 @@ def _inputs(obs, case, seed=0):
     elif case == "antipodal":
         # measurement a half turn in yaw from the prediction: e_R vanishes but is not at a minimum
         R_m = None
+    elif case == "fast_flight":
+        # 10 m/s and 10 rad/s: the nominal drag −c_v v̂ and damping −c_W Ω̂ are large terms
+        v, W = 10.0 * rnd(B, 3), 10.0 * rnd(B, 3)
     else:
         assert case == "generic", case
-    xh = torch.cat((p, v, df, R.reshape(B, 9), W, dtau), dim=-1)
+    xh = torch.cat((p, v, df, R.reshape(B, 9), W, dtau, uh), dim=-1)
     R_bar = R @ exp_so3(obs.dt * W)
     if R_m is None:
         if case == "antipodal":
@@ -74,17 +80,20 @@ def _inputs(obs, case, seed=0):
 
 
 CASES = ("generic", "linear_zone", "far_outside", "fast_spin", "zero_rate", "zero_error", "hover",
-         "yaw_plus_pi", "yaw_minus_pi", "antipodal")
+         "yaw_plus_pi", "yaw_minus_pi", "antipodal", "fast_flight")
 
 
 # finite differences (gradcheck) cost ~ batch × input width forward calls, so they run on one
 # sample and skip cases that repeat another's code paths (mirror sign, exp's Taylor zone)
-FD_CASES = ("generic", "far_outside", "fast_spin", "zero_error", "antipodal")
+FD_CASES = ("generic", "linear_zone", "far_outside", "fast_spin", "zero_error", "antipodal", "fast_flight")
 
 
+@pytest.mark.parametrize("motor_lag", (True, False), ids=("lag", "nolag"))
 @pytest.mark.parametrize("case", CASES)
-def test_observer_vjp(case):
-    obs = ExtendedStateObserver(SIH_QUADX, DT)
+def test_observer_vjp(case, motor_lag):
+    obs = ExtendedStateObserver(SIH_QUADX, DT, motor_lag=motor_lag)
+    assert (obs.a_n < 0.5) if motor_lag else (obs.a_n == 1.0)
+    assert obs.c_v > 0 and obs.c_W > 0   # the nominal drag and damping terms are exercised
     inputs = _inputs(obs, case)
     check_vjp(obs.step, obs.vjp, inputs, gradcheck=False)
     if case in FD_CASES:
@@ -93,7 +102,24 @@ def test_observer_vjp(case):
 
 def test_observer_vjp_other_vehicle_and_dt():
     obs = ExtendedStateObserver(X500, 0.004)
+    assert 0 < obs.a_n < 0.1 and obs.c_v == 0.5
     check_vjp(obs.step, obs.vjp, _inputs(obs, "generic", seed=3), gradcheck=False)
+
+
+def test_lag_constant():
+    """a_n = 1 − exp(−dt/τ_m); no lag (a_n = 1) with motor_lag=False or τ_m = 0."""
+    assert ExtendedStateObserver(SIH_QUADX, DT).a_n == pytest.approx(1 - math.exp(-DT / SIH_QUADX.motor_tau), rel=1e-15)
+    assert ExtendedStateObserver(SIH_QUADX, DT, motor_lag=False).a_n == 1.0
+    no_tau = dataclasses.replace(SIH_QUADX, motor_tau=0.0)
+    assert ExtendedStateObserver(no_tau, DT).a_n == 1.0
+
+
+def test_without_lag_the_wrench_state_is_the_command():
+    obs = ExtendedStateObserver(SIH_QUADX, DT, motor_lag=False)
+    xh, u, y, psi = _inputs(obs, "generic")
+    assert torch.equal(obs.step(xh, u, y, psi)[:, L.XH_U], u)
+    g_xh, g_u, _, _ = obs.vjp(xh, u, y, psi, torch.randn(B, L.XH_DIM, dtype=F64))
+    assert (g_xh[:, L.XH_U] == 0).all()
 
 
 @pytest.mark.parametrize("case", ("zero_error", "hover"))
@@ -116,32 +142,48 @@ def test_fal_regimes_are_exercised():
 
 
 def _reference_step(obs, xh, u, y, psi):
-    """``step`` exactly as written before ``vjp`` shared its forward (regression reference)."""
-    dt, m, s = obs.dt, obs.m, obs.shape
-    J = xh.new_tensor(obs.J)
-    ge3 = xh.new_tensor((0.0, 0.0, obs.g))
+    """The documented map written out term by term (regression reference for ``step``)."""
+    dt, m, s, a = obs.dt, obs.m, obs.shape, obs.a_n
+    v_ = obs.vehicle
+    J = xh.new_tensor(v_.inertia)
+    ge3 = xh.new_tensor((0.0, 0.0, v_.gravity))
     p, v, df = xh[:, L.XH_P], xh[:, L.XH_V], xh[:, L.XH_DF]
     R, W, dtau = L.mat(xh[:, L.XH_R]), xh[:, L.XH_W], xh[:, L.XH_DT]
-    f, tau = u[:, L.U_F], u[:, L.U_TAU]
+    uh = xh[:, L.XH_U] + a * (u - xh[:, L.XH_U])
+    f, tau = uh[:, :1], uh[:, 1:]
     b1, b2, b3, b4, b5, b6 = psi.unbind(-1)
     col = lambda t: t[:, None]  # noqa: E731
     e_p = p + dt * v - y[:, L.Y_P]
     p_n = p + dt * (v - col(b1) * e_p)
-    v_n = v + dt * (ge3 - f * R[:, :, 2] / m + df / m - col(b2) * fal(e_p, s.alpha1, s.delta_p))
+    v_n = v + dt * (ge3 - f * R[:, :, 2] / m - v_.drag * v / m + df / m
+                    - col(b2) * fal(e_p, s.alpha1, s.delta_p))
     df_n = df - dt * m * col(b3) * fal(e_p, s.alpha2, s.delta_p)
     R_bar = R @ exp_so3(dt * W)
     e_R = attitude_error(R_bar, L.mat(y[:, L.Y_R]))
     R_n = R @ exp_so3(dt * (W - col(b4) * e_R))
-    W_n = W + dt * ((tau + dtau - torch.cross(W, J * W, dim=-1)) / J - col(b5) * fal(e_R, s.alpha1, s.delta_R))
+    W_n = W + dt * ((tau + dtau - torch.cross(W, J * W, dim=-1) - v_.angular_damping * W) / J
+                    - col(b5) * fal(e_R, s.alpha1, s.delta_R))
     dtau_n = dtau - dt * col(b6) * J * fal(e_R, s.alpha2, s.delta_R)
-    return torch.cat((p_n, v_n, df_n, R_n.reshape(-1, 9), W_n, dtau_n), dim=-1)
+    return torch.cat((p_n, v_n, df_n, R_n.reshape(-1, 9), W_n, dtau_n, uh), dim=-1)
 
 
-@pytest.mark.parametrize("case", ("generic", "far_outside", "hover"))
-def test_step_unchanged(case):
-    obs = ExtendedStateObserver(SIH_QUADX, DT)
+@pytest.mark.parametrize("motor_lag", (True, False), ids=("lag", "nolag"))
+@pytest.mark.parametrize("case", ("generic", "far_outside", "hover", "fast_flight"))
+def test_step_matches_documented_map(case, motor_lag):
+    obs = ExtendedStateObserver(SIH_QUADX, DT, motor_lag=motor_lag)
     inputs = _inputs(obs, case)
-    assert torch.equal(obs.step(*inputs), _reference_step(obs, *inputs))
+    out = obs.step(*inputs)
+    assert out.shape == (B, L.XH_DIM) == (B, 28)
+    torch.testing.assert_close(out, _reference_step(obs, *inputs), rtol=1e-13, atol=1e-13)
+
+
+def test_hover_is_a_fixed_point():
+    """At hover with zero errors and the lagged wrench equal to the hover command, the
+    estimate only integrates its (zero) velocity: the nominal model balances exactly."""
+    obs = ExtendedStateObserver(SIH_QUADX, DT)
+    xh, u, y, psi = _inputs(obs, "hover")
+    out = obs.step(xh, u, y, psi)
+    torch.testing.assert_close(out, xh, rtol=0, atol=1e-15)
 
 
 def test_vjp_float32_runs():
