@@ -30,11 +30,12 @@ with ``k = max_rotor_torque / max_rotor_thrust`` (m; rotor drag torque ∝ thrus
 rotor follows its command with a first-order lag ``Ṫ = (T_cmd − T) / motor_tau`` (solved
 exactly over a substep) and is limited to ``[0, max_rotor_thrust]``.
 
-Mixer with saturation (:func:`mix_quad_x`): the commanded wrench is inverted exactly when
-it fits. Otherwise priority is (1) roll/pitch torque, (2) collective thrust, (3) yaw torque,
-as PX4's multicopter mixer does: a roll/pitch demand wider than the rotor range is scaled
-down (direction kept); the collective thrust is then moved by the least amount that keeps
-every rotor in range; finally the yaw torque is clipped to the headroom left.
+Mixer with saturation (``allocation.mix_quad_x``, the one copy the training model uses
+too): the commanded wrench is inverted exactly when it fits. Otherwise priority is (1)
+roll/pitch torque, (2) collective thrust, (3) yaw torque, as PX4's multicopter mixer does:
+a roll/pitch demand wider than the rotor range is scaled down (direction kept); the
+collective thrust is then moved by the least amount that keeps every rotor in range;
+finally the yaw torque is clipped to the headroom left.
 
 Rigid body, one substep of ``h ≤ physics_dt`` (semi-implicit Euler, drag and damping
 implicit so any drag coefficient is stable, exact SO(3) update)::
@@ -52,7 +53,7 @@ Measurement latency: every substep's end state is kept with its time; ``measure`
 newest state that is at least ``latency`` s old (sample-and-hold on the substep grid, so
 ``latency`` is rounded *up* to a whole substep; with the defaults, 5 ms = 5 substeps = one
 5 ms control tick). Before ``latency`` s have passed it returns the reset state. The noise
-model is ``measurement.NoisyMeasurement``: ``y = [p + n_p, R exp(n_R^), Ω + n_Ω]``.
+model is ``measurement.measure_state``: ``y = [p + n_p, R exp(n_R^), Ω + n_Ω]``.
 """
 from __future__ import annotations
 
@@ -64,13 +65,10 @@ from typing import Optional
 import torch
 
 from .. import layout as L
-from ..measurement import NoisyMeasurement
+# the mixer lives in allocation.py (one copy, shared with the training model); importable from here too
+from ..allocation import allocation_matrix, mix_quad_x
+from ..measurement import measure_state
 from ..vehicles import SIH_QUADX, VehicleParams
-
-# rows: roll, pitch, yaw sign of each rotor's contribution (PX4 quad-X, see module docstring)
-_SX = (-1.0, 1.0, 1.0, -1.0)
-_SY = (1.0, -1.0, 1.0, -1.0)
-_SZ = (1.0, 1.0, -1.0, -1.0)
 
 
 @dataclass(frozen=True)
@@ -124,41 +122,6 @@ def _rotate(R: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
     return torch.addcmul(torch.addcmul(R, A, RK), B, torch.cross(RK, ph, dim=-1))
 
 
-def allocation_matrix(arm: float, k_yaw: float, dtype=torch.float64, device=None) -> torch.Tensor:
-    """``A`` (4,4) with ``[f, τx, τy, τz] = A @ [T0..T3]`` (N, N·m; body FRD)."""
-    return torch.tensor((((1.0,) * 4), tuple(arm * s for s in _SX), tuple(arm * s for s in _SY),
-                         tuple(k_yaw * s for s in _SZ)), dtype=dtype, device=device)
-
-
-def mix_quad_x(cmd: torch.Tensor, arm: float, k_yaw: float, t_max: Optional[float]) -> torch.Tensor:
-    """Rotor thrust commands (B,4) N for the wrench ``cmd`` (B,4) = [f N, τ N·m body FRD].
-
-    ``t_max`` None: no limits (exact inverse). Otherwise each rotor ends in ``[0, t_max]``
-    with priority roll/pitch > thrust > yaw (module docstring). Non-finite commands give
-    non-finite rotor commands (the caller decides what a NaN command means).
-    """
-    sx, sy, sz = (cmd.new_tensor(s) for s in (_SX, _SY, _SZ))
-    f, tx, ty, tz = cmd.unbind(-1)
-    rp = (tx / (4 * arm))[:, None] * sx + (ty / (4 * arm))[:, None] * sy   # per-rotor roll/pitch share
-    coll = (f / 4)[:, None]
-    yaw = (tz / (4 * k_yaw))[:, None]
-    if t_max is None:
-        return coll + rp + yaw * sz
-    # (1) roll/pitch alone must fit in [0, t_max]: scale its spread down, keep its direction
-    spread = rp.amax(-1, keepdim=True) - rp.amin(-1, keepdim=True)
-    rp = rp * torch.clamp(t_max / spread.clamp_min(1e-12), max=1.0)
-    # (2) move the collective by the least amount that keeps every rotor in range
-    lo, hi = -rp.amin(-1, keepdim=True), t_max - rp.amax(-1, keepdim=True)
-    coll = torch.minimum(torch.maximum(coll, lo), hi)
-    base = coll + rp
-    # (3) yaw gets the headroom left: base_i + s_i y in [0, t_max] for every rotor
-    y_hi = torch.where(sz > 0, t_max - base, base).amin(-1, keepdim=True)
-    y_lo = -torch.where(sz > 0, base, t_max - base).amin(-1, keepdim=True)
-    yaw = torch.minimum(torch.maximum(yaw, y_lo), y_hi)
-    # round-off only: every term above already lies in range
-    return (base + yaw * sz).clamp(0.0, t_max)
-
-
 class EvalPlant:
     """B quad-X vehicles on the higher-fidelity model (see the module docstring)."""
 
@@ -178,15 +141,16 @@ class EvalPlant:
         self._A = allocation_matrix(vehicle.arm, self.k_yaw, **kw)
         self._J = torch.tensor(vehicle.inertia, **kw)
         self._ge3 = torch.tensor((0.0, 0.0, vehicle.gravity), **kw)
-        self._meas = NoisyMeasurement()
         self._x = None
 
     # -- state ---------------------------------------------------------------------------
     def reset(self, x0: torch.Tensor, rotor_thrust: Optional[torch.Tensor] = None):
         """Start from ``x0`` (B,18) at time 0, rotors at ``rotor_thrust`` (B,4) N or, if None,
         each at a quarter of the hover thrust ``m g / 4``; clears the latency buffer. A
-        training-model state (B,22) is accepted too: its rigid-body part is used (this plant
-        keeps per-rotor thrusts instead of the lagged wrench)."""
+        training-model state (B, L.X_DIM) is accepted too: its rigid-body part (the first
+        ``L.X_BODY_DIM`` entries) is used; this plant keeps per-rotor thrusts instead of the
+        lagged wrench, its own latency history instead of the delay line, and its own
+        parameters instead of the PAR block."""
         if x0.dim() == 2 and x0.shape[1] == L.X_DIM:
             x0 = x0[:, :L.X_BODY_DIM]
         if tuple(x0.shape) != (self.B, L.X_BODY_DIM):
@@ -330,4 +294,4 @@ class EvalPlant:
         noise ``noise`` (B,9) = [n_p m, n_R rad (rotation vector), n_Ω rad/s]."""
         if tuple(noise.shape) != (self.B, L.NOISE_DIM):
             raise ValueError(f"plant.measure: noise must have shape ({self.B}, {L.NOISE_DIM}), got {tuple(noise.shape)}")
-        return self._meas.step(self.delayed_state(), noise.to(dtype=self.dtype, device=self.device))
+        return measure_state(self.delayed_state(), noise.to(dtype=self.dtype, device=self.device))
