@@ -11,7 +11,7 @@ from metatune_torch.policy import GainPolicy, metatune_features
 from metatune_torch.rollout import autograd_loss
 
 
-def make_policy(seed=0, rate_limit=0.02):
+def make_policy(seed=0, rate_limit=2e-6):
     """A policy source with the rate limiter on (small enough to bind: the limiter is part of
     the map the gradient goes through)."""
     torch.manual_seed(seed)
@@ -83,6 +83,7 @@ def test_rate_limiter_stays_between_previous_and_target():
     prev, target = torch.rand(1000, 18, generator=g, dtype=torch.float64), 10 * torch.randn(1000, 18, generator=g, dtype=torch.float64)
     rho = 0.1 + torch.rand(18, generator=g, dtype=torch.float64)
     out = rate_limited(prev, target, rho)
-    assert ((out - prev).abs() <= rho).all()
+    tol = 1e-12  # round-off of prev + ρ·tanh(·) where tanh has saturated to 1
+    assert ((out - prev).abs() <= rho + tol).all()
     lo, hi = torch.minimum(prev, target), torch.maximum(prev, target)
-    assert ((out >= lo) & (out <= hi)).all()
+    assert ((out >= lo - tol) & (out <= hi + tol)).all()
