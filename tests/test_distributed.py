@@ -11,7 +11,9 @@ import torch.multiprocessing as mp
 from test_training import compose_cfg
 from metatune_torch.training.build import build_trainer
 
-OVERRIDES = ["mode=metatune", "trainer.steps=1", "trainer.batch=4", "seed=5"]
+# float64: the two ranks sum the same per-task gradients in another order; in float32 that
+# order alone moves the result by ~1e-7, which would hide a real difference of that size
+OVERRIDES = ["mode=metatune", "trainer.steps=1", "trainer.batch=4", "seed=5", "dtype=float64"]
 
 
 def _worker(rank, world, store, out_dir, result_path):

@@ -10,7 +10,7 @@ from metatune_torch import layout as L
 from metatune_torch.artefact import Artefact
 from metatune_torch.closed_loop import CrashCriteria
 from metatune_torch.disturbances import WindProfile
-from metatune_torch.dynamics import QuadrotorDynamics
+from metatune_torch.dynamics import QuadrotorDynamics, fill_delay_line, plant_parameters
 from metatune_torch.evaluation.plant import EvalPlant, PlantParams, allocation_matrix, mix_quad_x
 from metatune_torch.evaluation.sim_backend import SimBackend, tick_crash_flags
 from metatune_torch.gains import DEFAULT_GAINS
@@ -92,8 +92,10 @@ def test_ideal_plant_is_the_training_model():
     x[:, L.X_W] = 0.5 * torch.randn(B, 3, generator=g, dtype=F64)
     plant, dyn = EvalPlant(V, IDEAL, B), QuadrotorDynamics(V, 0.005, motor_lag=False)
     plant.reset(x)
-    x = torch.cat((x, torch.zeros(B, 4, dtype=F64)), -1)  # the training model's actuated-wrench state
-    for _ in range(100):
+    # the training model's state: actuated wrench, delay line and a plant without drag or damping
+    par = plant_parameters(V, 0.005, B, drag=0.0, angular_damping=0.0, motor_lag=False)
+    x = fill_delay_line(torch.cat((x, torch.zeros(B, 4 + L.MAX_DELAY * L.Y_DIM, dtype=F64), par), -1))
+    for _ in range(100):  # commands the rotors can meet: the training model's rotor limits never bind
         u = torch.cat((9 + torch.rand(B, 1, generator=g, dtype=F64),
                        0.05 * torch.randn(B, 3, generator=g, dtype=F64)), -1)
         d = 0.3 * torch.randn(B, 6, generator=g, dtype=F64)
@@ -146,10 +148,11 @@ def test_measurement_latency_reads_the_older_state():
     torch.testing.assert_close(L.mat(y[:, L.Y_R]), L.mat(p.state[:, L.X_R]) @ exp_so3(noise[:, 3:6]))
 
 
-def test_close_to_the_training_model_in_hover_and_slow_flight_not_in_fast_flight():
-    """Same controller (default gains) on both plants for 1 s, no noise: hover identical,
-    0.5 m/s a few cm apart (the ESO absorbs drag), 4 m/s tens of cm apart (drag, rotor
-    saturation, latency; both plants have the motor lag)."""
+def test_the_training_model_flies_like_the_plant_also_in_fast_flight():
+    """Same controller (default gains) on both plants for 1 s, no noise: hover identical, and
+    at 0.5 and 4 m/s within millimetres: the training model now carries the plant's drag,
+    rotor limits, motor lag and latency (before it did, the 4 m/s flights ended > 15 cm apart
+    and the plant tracked 5× worse)."""
     N, B = 200, 3
     tasks = make_tasks(["circle_2d"] * B, [0.0, 0.5, 4.0], [WindProfile()] * B, N, noise=SensorNoise(0, 0, 0))
     art = default_artefact()
@@ -164,11 +167,12 @@ def test_close_to_the_training_model_in_hover_and_slow_flight_not_in_fast_flight
     assert not bool(log.crashed.any())
     gap = (log.pos[:, -1] - train[:, -1, L.X_P]).norm(dim=-1)
     assert float(gap[0]) < 1e-9
-    assert float(gap[1]) < 0.06
-    assert float(gap[2]) > 0.15 and float(gap[2]) > 4 * float(gap[1])
-    # and the fast flight tracks far worse on the plant than on the training model
+    assert float(gap[1]) < 0.002   # measured 0.16 mm
+    assert float(gap[2]) < 0.02    # measured 4.3 mm
+    # and the fast flight tracks as well (or as badly) on the plant as on the training model
     err = lambda pos: (pos - tasks.ref[:, :, L.R_P]).norm(dim=-1).amax(-1)  # noqa: E731
-    assert float(err(log.pos)[2]) > 5 * float(err(train[..., L.X_P])[2])
+    ratio = float(err(log.pos)[2]) / float(err(train[..., L.X_P])[2])
+    assert 0.9 < ratio < 1.1       # measured 0.99
 
 
 # -- crashes ---------------------------------------------------------------------------------

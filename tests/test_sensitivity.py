@@ -8,6 +8,7 @@ import torch
 from conftest import make_inputs
 from metatune_torch.adjoint import adjoint_loss
 from metatune_torch.closed_loop import ClosedLoop
+from metatune_torch.controller import ControllerLimits
 from metatune_torch.gain_sources import schedule_index
 from metatune_torch.gains import default_gains
 from metatune_torch.rollout import simulate
@@ -138,7 +139,15 @@ def test_gauss_newton_matches_autograd_residual_jacobians(loop):
     assert lam.min() >= -1e-12 * lam.max()
 
 
-def test_gauss_newton_blocks_time_varying_and_base(loop):
+def unclamped_yaw_loop():
+    """A yaw-torque bound wide enough not to bind: the perturbed start with the sensor noise
+    of ``make_inputs`` saturates the default 0.1 N·m, and a clamped yaw torque hides k_R,z
+    and k_Ω,z from the rollout entirely (exact zeros in H and in the gradient)."""
+    return ClosedLoop.default(limits=ControllerLimits(yaw_torque_max=10.0))
+
+
+def test_gauss_newton_blocks_time_varying_and_base():
+    loop = unclamped_yaw_loop()
     inputs = make_inputs(B=2, N=18)
     res = forward_sensitivity(loop, perturbed_gains(2, 3), *inputs, variant="dt_adaptive_history", gauss_newton=True)
     H = res.gauss_newton
@@ -173,7 +182,8 @@ def test_attenuate_keeps_excited_and_removes_null_direction():
         attenuate(excited, H, 0.0)
 
 
-def test_attenuate_on_a_real_rollout_in_log_coordinates(loop):
+def test_attenuate_on_a_real_rollout_in_log_coordinates():
+    loop = unclamped_yaw_loop()
     inputs = make_inputs(B=2, N=20)
     gains = perturbed_gains(2, 1)
     res = forward_sensitivity(loop, gains, *inputs, variant="dt_fixed", gauss_newton=True)
@@ -208,9 +218,10 @@ def test_user_module_without_vjp(loop):
 def test_crashed_task_gets_zero_gradient(loop):
     inputs = make_inputs(B=2, N=30)
     gains = perturbed_gains(2, 1)
-    # roll-rate gain with dt·k_Ω/J_xx = 10, far past the discrete rate loop's stability
-    # limit: task 1 flips within a few steps and its state overflows to inf/NaN
-    gains[1, 0, 9] = 50.0
+    # rotational ESO gains far past the discrete observer's stability limit: task 1's
+    # estimate, then its commands and state overflow to inf/NaN (the rotors saturate, so a
+    # mere unstable rate loop no longer blows the state up)
+    gains[1, 0, 15:18] = torch.tensor([1e4, 1e8, 1e12], dtype=gains.dtype)
     res = forward_sensitivity(loop, gains, *inputs, variant="dt_fixed", gauss_newton=True)
     assert res.rollout.crashed.tolist() == [False, True]
     assert not torch.isfinite(res.rollout.x[1]).all()  # the non-finite path is exercised

@@ -52,8 +52,10 @@ def test_each_mode_runs_and_exports(tmp_path, mode, gn):
 def test_gauss_newton_attenuation_shrinks_an_update_the_loss_cannot_see(loop):
     """On a level circle at constant heading with no torque disturbance and no noise the yaw
     channel barely moves (only through the tilt's coupling), so the rollout hardly sees k_R,z:
-    H is ~1e-5 of its largest entry there. A gradient with a component along it loses
-    (almost all of) that component and keeps the well-excited one."""
+    H is ~1e-5 of its largest entry there. A gradient with a component along the rollout's
+    least-seen direction loses (almost all of) that component and keeps the well-excited one
+    (with the latency, lag and drag of the training plant, k_R,z couples to other gains,
+    so the least-seen direction is a mix rather than k_R,z alone)."""
     tasks = make_tasks(["circle_2d"] * 2, [2.0, 3.0], [WindProfile(force=1.0, force_dir=(1.0, 0.0, 0.0))] * 2, 120,
                        noise=SensorNoise(0, 0, 0))
     gains = default_gains(2, 1)
@@ -65,12 +67,11 @@ def test_gauss_newton_attenuation_shrinks_an_update_the_loss_cannot_see(loop):
     lo, hi = GainBounds.default().tensors(gains)
     D = (gains - lo) * (hi - gains) / (hi - lo)
     lam, V = torch.linalg.eigh(D.unsqueeze(-1) * H * D.unsqueeze(-2))
-    top = V[..., -1]  # best-excited direction, in the optimizer's coordinates
-    e = torch.zeros_like(gains)
-    e[..., kRz] = 1.0
-    g = top / D + e / D  # its gradient in gain space: one visible, one invisible component
+    top, low = V[..., -1], V[..., 0]  # best- and least-excited directions, in the optimizer's coordinates
+    assert float(lam[..., 0].max()) < 1e-4 * float(lam[..., -1].min())
+    g = top / D + low / D  # its gradient in gain space: one visible, one invisible component
     out = D * hook(g)   # back in the optimizer's coordinates
-    assert float((out * e).sum(-1).abs().max()) < 0.05
+    assert float((out * low).sum(-1).abs().max()) < 0.05
     assert float((out * top).sum(-1).min()) > 0.99
 
 
