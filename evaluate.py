@@ -11,25 +11,39 @@ config key is ``policy_artefact`` and this script rewrites a command-line ``poli
 to it (both spellings work; with Hydra's compose API use ``policy_artefact=``). The backend is the config
 group ``backend`` (``conf/backend/<name>.yaml``), built by ``hydra.utils.instantiate`` from
 its ``_target_`` and used only through ``evaluation.backend.Backend.fly``. Outputs
-(``table2.md``, ``table2.csv``, ``flights.csv``, ``error_<kind>.png``, ``summary.json``, see
-``evaluation.report``) go to Hydra's run dir. Status goes to the log (stderr); stdout gets
-one line::
+(``table2.md``, ``table2.csv``, ``flights.csv``, ``error_<kind>.png``, ``gains_<kind>.png``,
+``summary.json``, see ``evaluation.report``) go to Hydra's run dir. Status goes to the log
+(stderr); stdout gets one line::
 
     eval: backend=<b> mean_rmse_baseline=<m> mean_rmse_policy=<m> crashes_baseline=<n>
-          crashes_policy=<n> rmse_4ms_rel_change=<(policy-baseline)/baseline at 4 m/s>
+          crashes_policy=<n> rmse_2ms_rel_change=<x> rmse_3ms_rel_change=<x> rmse_4ms_rel_change=<x>
+
+(``<x>`` = policy / baseline − 1 of the paired mean RMSE at that speed, ``grid.headline``).
+
+Exit codes: 0 done; 2 a user error found before anything flew (a bad value, a missing,
+unreadable, foreign or invalid artefact file: artefacts are read as plain data only, so a
+crafted one cannot run code; or no vehicle to fly), one log line naming the field or file;
+1 the grid stopped early (the backend lost its vehicle), 130 Ctrl-C: both after writing the
+report of the flights flown (``flights.csv`` status column says which ended how). Any other
+error is a bug and keeps its traceback. The backend's ``close()`` runs on every exit (the
+PX4 bridge restores the parameters it changed).
 """
 from __future__ import annotations
 
 import logging
+import math
 import os
 import sys
+from dataclasses import asdict, is_dataclass
 
 import hydra
 import torch
+from hydra.errors import InstantiationException
 from hydra.utils import instantiate, to_absolute_path
 from omegaconf import DictConfig, OmegaConf
 
 from metatune_torch.artefact import Artefact, load_artefact
+from metatune_torch.evaluation.backend import BackendError
 from metatune_torch.evaluation.grid import METHODS, GridSpec, run_grid
 from metatune_torch.evaluation.report import write_report
 from metatune_torch.gains import DEFAULT_GAINS
@@ -44,16 +58,15 @@ ARGV_ALIASES = {"policy": "policy_artefact"}                          # see the 
 
 
 def load_method(path, field: str, vehicle: VehicleParams, dt: float):
-    """``(Artefact, label)`` for the ``baseline``/``policy`` argument ``path`` (None: default gains)."""
+    """``(Artefact, label)`` for the ``baseline``/``policy`` argument ``path`` (None: default gains).
+    The file is read as plain data and validated (``artefact.load_artefact``); every problem
+    is a ``ValueError`` naming ``field``, the file and the bad value."""
     if path is None or str(path).strip() == "":
         return Artefact(mode="default_gains", vehicle=vehicle, dt=dt, gains=torch.tensor(DEFAULT_GAINS)), DEFAULT_LABEL
     full = to_absolute_path(str(path))
     if not os.path.isfile(full):
         raise ValueError(f"{field}: no such artefact file {str(path)!r} (resolved to {full!r})")
-    try:
-        art = load_artefact(full)
-    except ValueError as e:
-        raise ValueError(f"{field}: {e}") from None
+    art = load_artefact(full, label=field)
     kind = "policy" if art.is_policy else f"gains J={art.gains.shape[0]}"
     return art, f"{art.mode} ({kind}, {os.path.basename(full)})"
 
@@ -66,23 +79,74 @@ def grid_spec(cfg: DictConfig) -> GridSpec:
     return GridSpec(**g)
 
 
-def run(cfg: DictConfig, output_dir: str) -> dict:
-    """Fly the grid of ``cfg`` and write the report into ``output_dir``; returns the summary."""
-    torch.set_num_threads(int(cfg.get("threads", 1)))
+def _instantiate(node, field: str):
+    """``hydra.utils.instantiate`` whose validation errors come out as ``ValueError`` naming ``field``."""
+    try:
+        return instantiate(node)
+    except InstantiationException as e:
+        cause = e.__cause__
+        if isinstance(cause, (ValueError, TypeError)):
+            msg = str(cause)
+            raise ValueError(msg if msg.startswith(field) else f"{field}: {msg}") from None
+        raise
+
+
+class Prepared:
+    """Everything a grid needs, checked: see :func:`prepare`. (A plain class: tests load this
+    script by path, where a dataclass cannot resolve its annotations.)"""
+
+    def __init__(self, spec: GridSpec, noise: SensorNoise, backend, artefacts: dict, labels: dict):
+        self.spec, self.noise, self.backend, self.artefacts, self.labels = spec, noise, backend, artefacts, labels
+
+
+def prepare(cfg: DictConfig, output_dir: str) -> Prepared:
+    """Check the config and read the artefacts, before anything flies. Every user error
+    (a bad grid/noise/dt/threads value, a missing, unreadable, foreign or invalid artefact,
+    a bad backend setting) is a ``ValueError`` naming the field."""
+    threads = cfg.get("threads", 1)
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
+    torch.set_num_threads(threads)
     spec = grid_spec(cfg)
-    noise = SensorNoise(**OmegaConf.to_container(cfg.noise, resolve=True))
-    vehicle = instantiate(cfg.vehicle)
-    if "_target_" not in cfg.backend:
-        raise ValueError("backend: the backend config (conf/backend/<name>.yaml) must set _target_")
-    backend = instantiate(cfg.backend)
-    dt = float(cfg.dt)
+    try:
+        noise = SensorNoise(**OmegaConf.to_container(cfg.noise, resolve=True))
+    except TypeError as e:
+        raise ValueError(f"noise: {e}") from None
+    for k, v in (asdict(noise) if is_dataclass(noise) else {}).items():
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"noise.{k} must be a finite number >= 0, got {v}")
+    dt = cfg.get("dt")
+    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not math.isfinite(dt) or dt <= 0:
+        raise ValueError(f"dt must be a finite number > 0 s, got {dt!r}")
+    vehicle = _instantiate(cfg.vehicle, "vehicle")
     artefacts, labels = {}, {}
     for m in METHODS:
-        artefacts[m], labels[m] = load_method(cfg.get(CONFIG_KEYS[m]), m, vehicle, dt)
+        artefacts[m], labels[m] = load_method(cfg.get(CONFIG_KEYS[m]), m, vehicle, float(dt))
         log.info("%s: %s", m, labels[m])
-    log.info("grid: %d cells × %d seeds, %g s flights, backend %s -> %s", len(spec.cells), len(spec.seeds),
-             spec.duration, backend.name, output_dir)
-    res = run_grid(backend, artefacts, spec, noise, labels, progress=bool(cfg.get("progress", True)))
+    if "_target_" not in cfg.backend:
+        raise ValueError("backend: the backend config (conf/backend/<name>.yaml) must set _target_")
+    backend = _instantiate(cfg.backend, "backend")
+    if hasattr(backend, "set_run_dir"):
+        backend.set_run_dir(output_dir)
+    return Prepared(spec, noise, backend, artefacts, labels)
+
+
+def fly(prep: Prepared, progress: bool = True):
+    """Fly the grid (``run_grid``); the backend is closed on every exit (``close()``, where it
+    has one: the PX4 bridge gives back any parameter it still holds changed)."""
+    try:
+        return run_grid(prep.backend, prep.artefacts, prep.spec, prep.noise, prep.labels, progress=progress)
+    finally:
+        close = getattr(prep.backend, "close", None)
+        if close is not None:
+            close()
+
+
+def report(cfg: DictConfig, prep: Prepared, output_dir: str) -> dict:
+    """Fly the prepared grid and write the report into ``output_dir``; returns the summary."""
+    log.info("grid: %d cells × %d seeds, %g s flights, backend %s -> %s", len(prep.spec.cells),
+             len(prep.spec.seeds), prep.spec.duration, prep.backend.name, output_dir)
+    res = fly(prep, progress=bool(cfg.get("progress", True)))
     summary = write_report(res, output_dir, plots=bool(cfg.get("plots", True)),
                            extra={"config": OmegaConf.to_container(cfg, resolve=True)})
     log.info("\n%s", summary["table_markdown"])
@@ -90,12 +154,33 @@ def run(cfg: DictConfig, output_dir: str) -> dict:
     return summary
 
 
+def run(cfg: DictConfig, output_dir: str) -> dict:
+    """:func:`prepare` then :func:`report`: fly the grid of ``cfg`` and write the report into
+    ``output_dir``; returns the summary (``summary["halted"]``: why the grid stopped early, or None)."""
+    return report(cfg, prepare(cfg, output_dir), output_dir)
+
+
 @hydra.main(config_path="conf", config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig):
     from hydra.core.hydra_config import HydraConfig
 
-    summary = run(cfg, HydraConfig.get().runtime.output_dir)
+    out = HydraConfig.get().runtime.output_dir
+    try:
+        prep = prepare(cfg, out)
+    except ValueError as e:  # a user error, before anything flew: one line, exit 2
+        log.error("%s", e)
+        sys.exit(2)
+    try:  # errors from here on are bugs (tracebacks), except these two
+        summary = report(cfg, prep, out)
+    except BackendError as e:  # nothing could be flown (e.g. no autopilot at the URL)
+        log.error("%s", e)
+        sys.exit(2)
     print(summary["final_line"], flush=True)
+    if summary.get("halted"):
+        n = sum(1 for f in summary["flights"] if f["status"] != "aborted:not_flown")
+        log.error("grid incomplete: %s; the report covers the %d flight(s) flown (status column of flights.csv)",
+                  summary["halted"], n)
+        sys.exit(130 if "operator" in summary["halted"] else 1)
 
 
 def alias_argv(argv):

@@ -12,8 +12,23 @@ so each task starts on its reference at its own speed, as on the ``sim`` backend
 ticks are logged into a :class:`FlightLog`: ``pos``/``att`` are SIH's ground truth
 (HIL_STATE_QUATERNION) where PX4 sends it, else PX4's estimate (``info["truth_source"]``);
 ``pos_est`` is PX4's estimate (EKF), so the tracking error is reported against both.
-A flight that is aborted (divergence, lost telemetry, PX4 leaving OFFBOARD) marks its task
-and every later one crashed (their unflown ticks are NaN) and ends with hold / land.
+
+Each task gets a status (``FlightLog.status``): ``ok``; ``crash`` (the controller diverged,
+in flight or in the logged state); ``aborted:<reason>`` when the flight was cut short by
+something else (``link``, ``late_ticks``, ``operator``, ``params``, ``left_offboard``) —
+the task in flight then, and ``aborted:not_flown`` for the later ones. Their unflown ticks
+are NaN. An abort ends with hold / land.
+
+Parameters: the originals of every parameter changed are written to a file
+(``originals_file``, or ``px4_params_original.json`` in the run dir given by
+``set_run_dir``; ``params.OriginalsStore``) before the first PARAM_SET, and restored on
+every way out of ``fly`` (normal end, abort, PX4 failsafe, exception, Ctrl-C), each value
+logged. If the link is lost, the bridge waits at most ``link_wait_s`` for the vehicle to
+answer again, then restores the parameters and lands it; if nothing answers it gives up
+(``FlightLog.halt`` says so: ``evaluate.py`` stops the grid and writes the report of the
+flights flown), leaving the file for ``python -m px4_bridge.restore <file>``. ``close()``
+tries once more. A Ctrl-C still propagates (:class:`FlightInterrupted`, a
+``KeyboardInterrupt`` carrying the partial ``FlightLog``) after the vehicle is safe.
 
 What PX4 cannot do, and so is not flown: the tasks' wind ``tasks.dist`` (SIH has no wind)
 and their sensor noise ``tasks.noise`` (PX4's EKF has its own); both are reported in ``info``.
@@ -22,6 +37,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from dataclasses import asdict, replace
 from typing import Optional, Union
 
@@ -30,7 +46,7 @@ import torch
 
 from metatune_torch import layout as L
 from metatune_torch.closed_loop import CrashCriteria
-from metatune_torch.evaluation.backend import FlightLog
+from metatune_torch.evaluation.backend import BackendError, FlightLog
 from metatune_torch.online import OnlineController
 from metatune_torch.tasks import TaskBatch
 from metatune_torch.vehicles import get_vehicle
@@ -38,25 +54,38 @@ from metatune_torch.vehicles import get_vehicle
 from . import leadin
 from .clock import Clock
 from .convert import yaw_from_R
-from .link import DEFAULT_URL, LinkError, MavLink
-from .offboard import (Aborted, LeftOffboard, OffboardConfig, OffboardLoop, OffboardSession, handover,
-                       new_record)
-from .params import ParamClient
+from .link import DEFAULT_URL, CommandFailed, LinkError, MavLink
+from .offboard import (Aborted, CommandsLost, Interrupted, LeftOffboard, OffboardConfig, OffboardLoop,
+                       OffboardSession, ParamsRefused, handover, new_record, status_of)
+from .params import OriginalsStore, ParamClient, ParamError
 
 log = logging.getLogger(__name__)
+
+ORIGINALS_NAME = "px4_params_original.json"
+
+
+class FlightInterrupted(KeyboardInterrupt):
+    """Ctrl-C during ``fly``, raised once the vehicle is safe; ``flight_log`` has what was flown."""
+
+    def __init__(self, flight_log: FlightLog):
+        super().__init__("interrupted by the operator (Ctrl-C)")
+        self.flight_log = flight_log
 
 
 class PX4Backend:
     """Backend ``px4``. ``url`` a pymavlink connection URL; ``connect_timeout`` s;
     ``time_scale`` vehicle s per wall s (PX4_SIM_SPEED_FACTOR, 1 for real time); ``crash``
     CrashCriteria (or a mapping) applied to the logged state; ``vehicle`` the airframe PX4
-    flies (VehicleParams, preset name or mapping; None: the artefact's); every other keyword
-    is an :class:`OffboardConfig` field (mode, setpoint_rate_hz, estimate_rate_hz, ...)."""
+    flies (VehicleParams, preset name or mapping; None: the artefact's); ``originals_file``
+    where the parameters' originals are kept (None: ``set_run_dir``'s folder, else a fresh
+    file in the temporary folder); every other keyword is an :class:`OffboardConfig` field
+    (mode, setpoint_rate_hz, estimate_rate_hz, link_wait_s, ...)."""
 
     name = "px4"
 
     def __init__(self, url: str = DEFAULT_URL, connect_timeout: float = 15.0, time_scale: float = 1.0,
-                 crash: Union[CrashCriteria, dict, None] = None, vehicle=None, **offboard):
+                 crash: Union[CrashCriteria, dict, None] = None, vehicle=None, originals_file: Optional[str] = None,
+                 **offboard):
         self.url, self.connect_timeout = str(url), float(connect_timeout)
         # the airframe PX4 flies: its rotors set the MC_* scale and the thrust normalisation
         # (None: the artefact's own model); the controller always uses the artefact's model
@@ -65,25 +94,79 @@ class PX4Backend:
         self.cfg = OffboardConfig.from_kwargs(offboard)
         self.crash = crash if isinstance(crash, CrashCriteria) else CrashCriteria(**dict(crash or {}))
         self.link: Optional[MavLink] = None
-        self._unrestored = []  # ParamClients whose changes could not be undone yet (link was down)
+        self.originals_file = originals_file
+        self.originals: Optional[OriginalsStore] = None  # made at the first flight, shared by all of them
+        self.link_lost: Optional[str] = None              # set once the vehicle stopped answering for good
+
+    def set_run_dir(self, path: str):
+        """Keep the parameters' originals in ``path/px4_params_original.json`` (unless
+        ``originals_file`` was given)."""
+        if self.originals_file is None:
+            self.originals_file = os.path.join(path, ORIGINALS_NAME)
+
+    def _store(self) -> OriginalsStore:
+        if self.originals is None:
+            self.originals = OriginalsStore(self.originals_file)
+        return self.originals
+
+    def _client(self, link) -> ParamClient:
+        cfg = self.cfg
+        return ParamClient(link, rate_hz=cfg.param_rate_hz, timeout=cfg.param_timeout, retries=cfg.param_retries,
+                           originals=self._store())
+
+    def _alive(self, link) -> bool:
+        return link is not None and link.conn is not None and link.heartbeat_age() <= self.cfg.heartbeat_timeout \
+            and link.estimate_age() <= 2 * self.cfg.telemetry_timeout
+
+    def _wait_link(self, link, seconds: float) -> bool:
+        """Wait up to ``seconds`` for a lost link to answer again (a fresh HEARTBEAT and estimate)."""
+        hb = min(self.cfg.heartbeat_timeout, 1.5)
+        try:
+            link.wait_for(lambda: link.heartbeat_age() < hb and link.estimate_age() < 2 * self.cfg.telemetry_timeout,
+                          seconds, "the vehicle to answer again")
+            return True
+        except LinkError:
+            return False
+
+    def restore_params(self, wait: bool = True) -> bool:
+        """Write back every original still pending (waiting up to ``link_wait_s`` for a lost
+        link, unless ``wait`` is False or the vehicle was given up on); returns whether
+        nothing is left. What is left is logged with the file that keeps it."""
+        store = self.originals
+        if store is None or not len(store):
+            return True
+        link = self.link
+        if link is not None and not self._alive(link) and wait and self.link_lost is None:
+            log.warning("px4: link down; waiting up to %g s to restore %s", self.cfg.link_wait_s,
+                        ", ".join(sorted(store.values)))
+            self._wait_link(link, self.cfg.link_wait_s)
+        if link is not None and self._alive(link):
+            self._client(link).restore()
+        if len(store):
+            log.error("px4: parameters left changed on the vehicle: %s; originals in %s: restore them with "
+                      "python -m px4_bridge.restore %s", store.snapshot(), store.path, store.path)
+            return False
+        return True
 
     def close(self):
-        """Restore any parameters still pending, then close the link."""
+        """Restore any parameters still pending (see :meth:`restore_params`), then close the link."""
         if self.link is not None:
-            for pc in self._unrestored:
-                if pc.original and self.link.heartbeat_age() < self.cfg.heartbeat_timeout:
-                    pc.restore()
-            self._unrestored = [pc for pc in self._unrestored if pc.original]
-            if self._unrestored:
-                log.error("px4: parameters left changed on the vehicle: %s",
-                          {k: v for pc in self._unrestored for k, v in pc.original.items()})
+            self.restore_params(wait=True)
             self.link.close()
             self.link = None
 
     def _connect(self) -> MavLink:
+        if self.link_lost is not None:
+            raise BackendError(f"px4: {self.link_lost}; not flying on")
         if self.link is None or self.link.heartbeat_age() > self.cfg.heartbeat_timeout:
-            self.close()
-            self.link = MavLink(self.url, clock=self.clock).connect(self.connect_timeout)
+            if self.link is not None:
+                self.link.close()
+                self.link = None
+            try:
+                self.link = MavLink(self.url, clock=self.clock).connect(self.connect_timeout)
+            except LinkError as e:
+                raise BackendError(f"px4: {e} (is PX4 running and sending to this URL? backend.url / px4.url)") \
+                    from None
         return self.link
 
     @torch.no_grad()
@@ -97,50 +180,86 @@ class PX4Backend:
         if wind:
             log.warning("px4: the tasks' wind cannot be applied on PX4 (SIH has no wind); flown in calm air")
         link = self._connect()
-        self._ready(link)
+        try:
+            self._ready(link)
+        except LinkError as e:
+            raise BackendError(f"px4: {e}") from None
         cfg = self.cfg
-        params = ParamClient(link, rate_hz=cfg.param_rate_hz, timeout=cfg.param_timeout, retries=cfg.param_retries)
+        params = self._client(link)
         airframe = self.vehicle or artefact.vehicle
         loop = OffboardLoop(link, artefact, cfg, params, airframe)
-        rates = loop.configure_telemetry()
-        est = link.wait_estimate(2.0)
-        truth = self._wait_truth(link, est) if "HIL_STATE_QUATERNION" in rates else False
         aux = artefact if (artefact.is_policy or artefact.gains.shape[0] == 1) else replace(artefact,
                                                                                             gains=artefact.gains[:1])
         session = OffboardSession(link, cfg, airframe, params)
         recs = [None] * B
-        aborted, reason, values, clamped = None, None, {}, []
+        self._done = [False] * B
+        aborted, reason, values, clamped, rates, truth = None, None, {}, [], {}, False
+        interrupted = False
         try:
-            values, clamped = loop.apply_gains(self._first_gains(aux, est, tasks))
+            rates = loop.configure_telemetry()
+            est = link.wait_estimate(2.0)
+            truth = self._wait_truth(link, est) if "HIL_STATE_QUATERNION" in rates else False
+            try:
+                values, clamped = loop.apply_gains(self._first_gains(aux, est, tasks))
+            except ParamError as e:
+                raise _as(ParamsRefused, f"PX4 did not take the gains: {e}") from None
             plan = self._plan(tasks, est)
             session.enter()
             loop.start_gain_streaming()
             self._fly_all(loop, aux, artefact, tasks, recs, plan)
         except Aborted as e:
-            aborted, reason = e, str(e)
-            log.error("px4: flight aborted: %s", e)
-        except BaseException as e:  # Ctrl-C or a bug: never leave the vehicle in OFFBOARD
+            aborted = e
+        except CommandFailed as e:
+            aborted = _as(CommandsLost, f"PX4 refused a command: {e}", cfg.on_interrupt if session.active else None)
+            aborted.status = "aborted:refused"
+        except LinkError as e:
+            aborted = _as(CommandsLost, f"link: {e}", cfg.on_telemetry_loss if session.active else None)
+        except KeyboardInterrupt:
+            interrupted = True
+            aborted = _as(Interrupted, "interrupted by the operator (Ctrl-C)", cfg.on_interrupt if session.active
+                          else None)
+        except BaseException as e:  # a bug: never leave the vehicle in OFFBOARD, give the parameters back
             loop.stop_gain_streaming()
             if session.active:
                 session.leave(cfg.on_interrupt, f"{type(e).__name__}: {e}")
-            session.restore_params()
-            if params.original:
-                self._unrestored.append(params)
+            self.restore_params(wait=False)
             raise
         finally:
             loop.stop_gain_streaming()
-        self._finish(session, aborted)
-        if params.original:
-            self._unrestored.append(params)
+        if aborted is not None:
+            reason = str(aborted)
+            log.error("px4: flight aborted (%s): %s", aborted.status, aborted)
+        status = self._statuses(aborted)
+        halt = self._finish(session, aborted)
+        self.restore_params(wait=halt is None)
         info = {"backend": self.name, "url": self.url, "mode": cfg.mode, "type_mask": loop.type_mask,
                 "setpoint_rate_hz": 1.0 / (loop.send_every * dt), "telemetry_requested": rates,
                 "truth_source": "hil_state_quaternion" if truth else "estimate",
                 "truth_frame": link.truth_frame.how, "mc_params": values, "mc_clamped": clamped,
                 "ticks": loop.ticks, "overruns": loop.overruns, "stale_estimates": loop.stale,
                 "tick_compute_ms": _stats(loop.compute_s), "tick_late_ms": _stats(loop.late_s),
-                "aborted": reason, "wind_applied": False, "wind_requested": wind, "sensor_noise_applied": False,
+                "aborted": reason, "halt": halt, "params_left_changed": self._store().snapshot(),
+                "originals_file": self._store().path, "foreign_sources": {str(k): v for k, v in link.foreign.items()},
+                "wind_applied": False, "wind_requested": wind, "sensor_noise_applied": False,
                 "config": asdict(cfg), "vehicle": airframe.to_dict()}
-        return self._log(tasks, recs, truth, info)
+        out = self._log(tasks, recs, truth, info, status, halt)
+        if interrupted:
+            raise FlightInterrupted(out)
+        return out
+
+    def _statuses(self, aborted) -> list:
+        """Per task: ok if flown to its end; the abort's status for the first task not done;
+        aborted:not_flown for the later ones."""
+        out, first = [], True
+        for done in self._done:
+            if done:
+                out.append("ok")
+            elif aborted is not None and first:
+                out.append(status_of(aborted))
+                first = False
+            else:
+                out.append("aborted:not_flown")
+        return out
 
     # -- pieces ----------------------------------------------------------------------------------
     def _wait_truth(self, link, est) -> bool:
@@ -201,27 +320,59 @@ class PX4Backend:
                 ctl = handover(OnlineController(art, 1, n_steps=tasks.n_steps), ctl)
                 recs[i] = new_record()
                 loop.run(ctl, chunk, recs[i])
+                self._done[i] = True
 
-    def _finish(self, session, aborted):
+    def _finish(self, session, aborted) -> Optional[str]:
         """End the flight: land after success; after an abort, the commanded hold or land
-        (a hold lasts ``hold_before_land_s``, then lands); wait for the disarm if the link is up."""
+        (a hold lasts ``hold_before_land_s``, then lands); wait for the disarm while the link
+        answers. A lost link is waited for at most ``link_wait_s``; returns None, or the reason
+        to give up on the vehicle (the link did not come back)."""
         cfg, link = self.cfg, self.link
         if aborted is None:
             session.land("flight done")
-            return
-        if isinstance(aborted, LeftOffboard) or aborted.action is None:
+        elif isinstance(aborted, Interrupted):  # the operator wants out: command the landing, do not wait for it
+            if aborted.action is not None:
+                session.leave(aborted.action, str(aborted))
+            else:
+                session.restore_params()
+        elif isinstance(aborted, LeftOffboard) or aborted.action is None:
             session.restore_params()
             # PX4's own failsafe hold is ended with a landing; a pilot's manual mode is left alone
-            if not (link.armed and link.mode_name == "AUTO.LOITER"):
-                return
+            if link.armed and link.mode_name == "AUTO.LOITER":
+                self._hold_then_land(session)
         else:
             session.leave(aborted.action, str(aborted))
+            self._hold_then_land(session)
+        if self._alive(link):
+            return None
+        log.error("px4: the vehicle does not answer (no HEARTBEAT for %.1f s, no estimate for %.1f s): waiting up "
+                  "to %g s for it, to restore its parameters and land it", link.heartbeat_age(),
+                  link.estimate_age(), cfg.link_wait_s)
+        if not self._wait_link(link, cfg.link_wait_s):
+            self.link_lost = (f"the link to the vehicle on {self.url} was lost and did not come back within "
+                              f"{cfg.link_wait_s:g} s")
+            log.error("px4: %s; giving up on it", self.link_lost)
+            return self.link_lost
+        log.warning("px4: the vehicle answers again (mode %s, %s)", link.mode_name,
+                    "armed" if link.armed else "disarmed")
+        self.restore_params(wait=False)
+        if link.armed:
+            try:
+                if link.mode_name not in ("AUTO.LAND",):
+                    link.set_mode("AUTO.LAND", timeout=cfg.command_timeout, retries=cfg.command_retries)
+                session.wait_disarmed(cfg.land_timeout)
+            except LinkError as e:
+                log.error("px4: landing after the link came back: %s", e)
+        return None
+
+    def _hold_then_land(self, session):
+        cfg, link = self.cfg, self.link
         try:
-            if link.mode_name == "AUTO.LOITER":
+            if link.mode_name == "AUTO.LOITER" and self._alive(link):
                 link.clock.sleep(cfg.hold_before_land_s)
                 link.set_mode("AUTO.LAND", timeout=cfg.command_timeout, retries=cfg.command_retries)
-            if link.heartbeat_age() < cfg.heartbeat_timeout:
-                link.wait_armed(False, cfg.land_timeout)
+            if self._alive(link):
+                session.wait_disarmed(cfg.land_timeout)
         except LinkError as e:
             log.error("px4: landing after the abort: %s", e)
 
@@ -235,7 +386,7 @@ class PX4Backend:
             except LinkError:
                 raise LinkError(f"vehicle still armed in {link.mode_name}: not starting a flight") from None
 
-    def _log(self, tasks, recs, truth: bool, info: dict) -> FlightLog:
+    def _log(self, tasks, recs, truth: bool, info: dict, status: list, halt: Optional[str]) -> FlightLog:
         B, N = tasks.batch, tasks.n_steps
         pos = np.full((B, N, 3), np.nan)
         att = np.full((B, N, 9), np.nan)
@@ -255,33 +406,43 @@ class PX4Backend:
                 pos[i, :n], att[i, :n] = pos_est[i, :n], np.stack(r["att_est"])
         t = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
         pos_ref = tasks.ref[..., L.R_P]
-        crashed = torch.as_tensor(flown < N)
-        # FlightLog convention: N if none; an aborted task is dated to its first unflown tick
-        crash_step = torch.as_tensor(np.where(flown < N, np.minimum(flown, N - 1), N), dtype=torch.long)
+        status = list(status)
+        # crash_step: the first flagged tick; for a task that ended early, its first unflown tick; N if none
+        crash_step = torch.full((B,), N, dtype=torch.long)
         X = torch.cat((t(pos), torch.zeros(B, N, 3, dtype=torch.float64), t(att), torch.zeros(B, N, 3,
                                                                                               dtype=torch.float64)), -1)
         for i in range(B):
-            if flown[i] == 0:
-                crash_step[i] = 0
-                continue
             n = int(flown[i])
+            if n < N:
+                crash_step[i] = min(n, N - 1)
+            if n == 0:
+                continue
             x = X[i:i + 1, :n]
             # flags() wants N+1 states for N samples: the last state is checked against the last sample
             flags = self.crash.flags(torch.cat((x, x[:, -1:]), 1), tasks.ref[i:i + 1, :n])[0, :n]
-            flags |= ~torch.isfinite(X[i, :n]).all(-1)
+            finite = torch.isfinite(X[i, :n]).all(-1)
+            if status[i].startswith("aborted:"):
+                # cut short by something else: samples without ground truth (the link going) are
+                # no sign of a crash; only the criteria on the samples that were logged count
+                flags &= finite
+            else:
+                flags |= ~finite
             if bool(flags.any()):
-                crashed[i] = True
+                status[i] = "crash"
                 crash_step[i] = int(flags.nonzero()[0])
+        crashed = torch.tensor([st == "crash" for st in status])
         err = lambda p: (t(p) - pos_ref).pow(2).sum(-1).mean(-1).sqrt()  # noqa: E731
         info["rmse_truth"] = err(pos).tolist()
         info["rmse_est"] = err(pos_est).tolist()
         info["est_truth_gap_rmse"] = (t(pos_est) - t(pos)).pow(2).sum(-1).mean(-1).sqrt().tolist()
         fmt = lambda xs: "[" + ", ".join(f"{x:.3f}" for x in xs) + "]"  # noqa: E731
-        log.info("px4: %d task(s), %d crashed; position RMSE vs truth %s m, vs PX4's estimate %s m; "
-                 "%d of %d ticks late", B, int(crashed.sum()), fmt(info["rmse_truth"]), fmt(info["rmse_est"]),
-                 info["overruns"], info["ticks"])
+        info["status"] = status
+        log.info("px4: %d task(s): %s; position RMSE vs truth %s m, vs PX4's estimate %s m; %d of %d ticks late",
+                 B, ", ".join(f"task {i} {st}" for i, st in enumerate(status)), fmt(info["rmse_truth"]),
+                 fmt(info["rmse_est"]), info["overruns"], info["ticks"])
         return FlightLog(t=torch.arange(N, dtype=torch.float64) * tasks.dt, pos=t(pos), pos_ref=pos_ref, att=t(att),
-                         crashed=crashed, crash_step=crash_step, pos_est=t(pos_est), gains=t(gains), info=info)
+                         crashed=crashed, crash_step=crash_step, pos_est=t(pos_est), gains=t(gains), info=info,
+                         status=status, halt=halt)
 
 
 def _stats(xs) -> dict:
@@ -290,3 +451,9 @@ def _stats(xs) -> dict:
         return {}
     a = np.asarray(xs) * 1e3
     return {"mean": float(a.mean()), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+def _as(cls, reason: str, action: Optional[str] = None):
+    e = cls(reason)
+    e.action = action
+    return e

@@ -12,12 +12,22 @@ a serial device for HIL). The link speaks MAVLink 2 (ODOMETRY has no MAVLink 1 f
 Threads: the receive thread parses under the I/O lock and updates the telemetry and the
 tables of acks and parameters; every send goes through the same lock (pymavlink's
 connection objects are not thread-safe). Waiters sleep on one condition variable.
+
+One autopilot: the link locks onto the first autopilot HEARTBEAT's (sysid, compid) and, on
+a UDP server URL (``udpin:``), onto the address it came from. Everything from any other
+(sysid, compid) or address is dropped before it is used, and every send goes to the locked
+address only (pymavlink's UDP server would otherwise send to every address it has heard
+from); each stranger is logged once and counted in ``foreign``. Two autopilots that both
+call themselves system 1 therefore never both get commands.
 """
 from __future__ import annotations
 
+import errno
 import logging
 import os
+import socket
 import threading
+import time
 from collections import defaultdict
 from typing import Callable, Optional
 
@@ -71,6 +81,9 @@ class MavLink:
         self.estimate_source = estimate_source
         self.conn = None
         self.target_system = self.target_component = None
+        self.peer_address = None              # (host, port) of the locked autopilot on a UDP server link
+        self.foreign = {}                     # (address or None, sysid, compid) -> messages/datagrams ignored
+        self._rx_address = None
         self._io = threading.Lock()
         self._cv = threading.Condition()
         self._stop = threading.Event()
@@ -101,9 +114,11 @@ class MavLink:
             return self
         self._reset_state()
         self.target_system = self.target_component = None  # found again from the first HEARTBEAT
+        self.peer_address, self._rx_address, self.foreign = None, None, {}
         self._stop.clear()
         self.conn = mavutil.mavlink_connection(self.url, source_system=self.source_system,
                                                source_component=self.source_component, autoreconnect=False)
+        self._filter_udp(self.conn)
         for fn, name in ((self._rx_loop, "mavlink-rx"), (self._heartbeat_loop, "gcs-heartbeat")):
             t = threading.Thread(target=fn, name=name, daemon=True)
             t.start()
@@ -116,6 +131,42 @@ class MavLink:
         log.info("connected to system %d component %d on %s (mode %s, %s)", self.target_system,
                  self.target_component, self.url, self.mode_name, "armed" if self.armed else "disarmed")
         return self
+
+    def _filter_udp(self, conn):
+        """On a UDP server connection, read datagrams ourselves: once locked, drop those from
+        any address but the autopilot's before pymavlink parses them, and keep the send list
+        (``conn.clients``) to that address alone."""
+        if not (isinstance(conn, mavutil.mavudp) and conn.udp_server):
+            return
+
+        def recv(n=None):
+            try:
+                data, addr = conn.port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+            except socket.error as e:
+                if e.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
+                    return ""
+                raise
+            if self.peer_address is not None and addr != self.peer_address:
+                self._note_foreign(addr, None, None)
+                return ""
+            self._rx_address = addr
+            if self.peer_address is None or addr == self.peer_address:
+                conn.clients.add(addr)
+                conn.clients_last_alive[addr] = time.time()
+            return data
+
+        conn.recv = recv
+
+    def _note_foreign(self, addr, sysid, compid):
+        key = (addr, sysid, compid)
+        n = self.foreign.get(key, 0)
+        self.foreign[key] = n + 1
+        if n == 0:
+            who = (f"address {addr[0]}:{addr[1]}" if addr else "") + \
+                  (f" system {sysid} component {compid}" if sysid is not None else "")
+            log.warning("ignoring a second MAVLink source (%s): locked onto system %s component %s%s",
+                        who.strip(), self.target_system, self.target_component,
+                        f" at {self.peer_address[0]}:{self.peer_address[1]}" if self.peer_address else "")
 
     def close(self):
         """Stop both threads and close the connection (idempotent)."""
@@ -180,8 +231,13 @@ class MavLink:
             if mtype != "HEARTBEAT" or msg.type in (M.MAV_TYPE_GCS, M.MAV_TYPE_ONBOARD_CONTROLLER) \
                     or msg.autopilot == M.MAV_AUTOPILOT_INVALID:
                 return
-            self.target_system, self.target_component = sysid, compid
-        elif sysid != self.target_system:
+            with self._io:  # lock onto this autopilot (and its address on a UDP server link)
+                self.target_system, self.target_component = sysid, compid
+                if self._rx_address is not None and isinstance(self.conn, mavutil.mavudp):
+                    self.peer_address = self._rx_address
+                    self.conn.clients = {self.peer_address}
+        elif (sysid, compid) != (self.target_system, self.target_component):
+            self._note_foreign(None, sysid, compid)
             return
         now = self.clock.now()
         with self._cv:
@@ -279,6 +335,8 @@ class MavLink:
         if self.conn is None:
             raise LinkError("link is not connected")
         with self._io:
+            if self.peer_address is not None:
+                self.conn.clients = {self.peer_address}
             getattr(self.conn.mav, name + "_send")(*args)
 
     def time_boot_ms(self) -> int:

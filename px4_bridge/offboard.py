@@ -17,10 +17,12 @@ AUTO.LAND or AUTO.LOITER, so the vehicle is never armed in OFFBOARD without setp
 the command cannot get through, PX4's own offboard-loss failsafe (COM_OF_LOSS_T) takes over.
 Triggers: no new estimate for ``telemetry_timeout`` s or no HEARTBEAT for
 ``heartbeat_timeout`` s (-> land), divergence (non-finite command, position error beyond
-``max_pos_error`` m, tilt beyond ``max_tilt_deg``, or more than ``max_late_fraction`` of the
-last second's ticks late: the companion cannot keep up; -> hold, then land), Ctrl-C (-> land), PX4
-leaving OFFBOARD by itself (-> nothing is commanded: PX4 is in charge). Parameters changed
-are restored on the way out.
+``max_pos_error`` m, tilt beyond ``max_tilt_deg``: a crash; or more than ``max_late_fraction``
+of the last second's ticks late: the companion cannot keep up, :class:`CannotKeepUp`, which
+is reported as ``aborted:late_ticks``, not as a crash; -> hold, then land), Ctrl-C (-> land),
+PX4 leaving OFFBOARD by itself (-> nothing is commanded: PX4 is in charge). Each exception
+carries the flight status it stands for (:func:`status_of`). Parameters changed are
+restored on the way out; waits for the disarm end as soon as the link stops answering.
 """
 from __future__ import annotations
 
@@ -74,7 +76,9 @@ class OffboardConfig:
     on_telemetry_loss: str = "AUTO.LAND"
     on_interrupt: str = "AUTO.LAND"
     hold_before_land_s: float = 2.0   # s in hold after a divergence, then land
-    land_timeout: float = 30.0        # s to wait for touchdown and disarm
+    land_timeout: float = 30.0        # s to wait for touchdown and disarm (while the link answers)
+    link_wait_s: float = 10.0         # s to wait for a lost link to answer again (to restore the
+                                      # parameters and land) before giving up on the vehicle
 
     def __post_init__(self):
         if self.mode not in setpoints.MODES:
@@ -101,21 +105,59 @@ class OffboardConfig:
 
 
 class Aborted(RuntimeError):
-    """The flight stopped early; ``action`` is the mode commanded (None: PX4 took over)."""
+    """The flight stopped early; ``action`` is the mode commanded (None: PX4 took over);
+    ``status`` what the flight is reported as (``evaluation.backend``: ``crash`` is the
+    controller's doing, ``aborted:<reason>`` is not)."""
 
     action: Optional[str] = None
+    status = "aborted:unknown"
 
 
 class TelemetryLost(Aborted):
-    pass
+    status = "aborted:link"
 
 
 class Diverged(Aborted):
-    pass
+    """The controller diverged (non-finite command, position error, tilt): a crash."""
+
+    status = "crash"
+
+
+class CannotKeepUp(Aborted):
+    """The companion loop fell behind (late ticks): the machine, not the controller."""
+
+    status = "aborted:late_ticks"
 
 
 class LeftOffboard(Aborted):
-    pass
+    status = "aborted:left_offboard"
+
+
+class Interrupted(Aborted):
+    """Ctrl-C (KeyboardInterrupt) in flight."""
+
+    status = "aborted:operator"
+
+
+class ParamsRefused(Aborted):
+    """PX4 did not confirm the gains (PARAM_SET) before take-off."""
+
+    status = "aborted:params"
+
+
+class CommandsLost(Aborted):
+    """A command (mode, arming) got no answer, or PX4 refused it."""
+
+    status = "aborted:link"
+
+
+def status_of(e: BaseException) -> str:
+    """The flight status an exception that ended a flight stands for."""
+    if isinstance(e, Aborted):
+        return e.status
+    if isinstance(e, KeyboardInterrupt):
+        return Interrupted.status
+    return "aborted:error"
 
 
 class OffboardSession:
@@ -196,12 +238,25 @@ class OffboardSession:
             return False
         return not self.params.restore()
 
+    def link_alive(self) -> bool:
+        return self.link.heartbeat_age() <= self.cfg.heartbeat_timeout and \
+            self.link.estimate_age() <= 2 * self.cfg.telemetry_timeout
+
+    def wait_disarmed(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for the disarm, but only while the link answers: a dead
+        link is not waited out (LinkError as soon as no HEARTBEAT came for heartbeat_timeout)."""
+        hb = self.cfg.heartbeat_timeout
+        self.link.wait_for(lambda: (not self.link.armed) or self.link.heartbeat_age() > hb, timeout, "disarmed")
+        if self.link.armed:
+            raise LinkError(f"no HEARTBEAT for {hb} s while waiting for the disarm")
+        return True
+
     def land(self, reason: str = "done") -> bool:
         """AUTO.LAND and wait for touchdown and disarm (PX4 disarms itself after landing)."""
         if not self.leave("AUTO.LAND", reason, normal=True):
             return False
         try:
-            self.link.wait_armed(False, self.cfg.land_timeout)
+            self.wait_disarmed(self.cfg.land_timeout)
             log.info("landed and disarmed")
             return True
         except LinkError:
@@ -295,7 +350,7 @@ class OffboardLoop:
                 w = self._late
                 if len(w) == w.maxlen and sum(w) > self.cfg.max_late_fraction * w.maxlen:
                     # a controller starved of CPU flies worse than PX4's own: hand over
-                    raise _abort(Diverged, f"companion loop cannot keep up: {sum(w)} of the last {w.maxlen} "
+                    raise _abort(CannotKeepUp, f"companion loop cannot keep up: {sum(w)} of the last {w.maxlen} "
                                            f"ticks late by more than {self.dt * 1e3:.0f} ms", self.cfg.on_divergence)
             t_tick, self._t_next = self._t_next, self._t_next + self.dt
             self._tick(ctl, chunk, k, now, t_tick, record)

@@ -2,9 +2,16 @@
 
 :class:`ParamClient` sets parameters the way MAVProxy does: one PARAM_SET at a time,
 spaced by ``1 / rate_hz``, each confirmed by the PARAM_VALUE PX4 answers with (same name,
-value equal to the float32 that was sent) and resent on a timeout or a mismatch. Before a
-parameter is first changed its current value is read and remembered; :meth:`restore`
-writes every remembered value back (also on ``with`` exit).
+value equal to the float32 that was sent) and resent on a timeout or a mismatch. A value
+PX4 already holds (read, or confirmed earlier) is not sent again. Before a parameter is
+first changed its current value is read and remembered in an :class:`OriginalsStore`,
+which writes it to a small JSON file *before* the PARAM_SET goes out (so a bridge killed
+with -9 leaves the originals on disk: ``python -m px4_bridge.restore <file>`` writes them
+back); :meth:`ParamClient.restore` writes every remembered value back (also on ``with``
+exit), logs each one, and removes the file once nothing is left to restore. A store shared
+by several clients (one per flight) keeps the *first* original of each name, so a flight
+that starts while an earlier one's changes are still on the vehicle never takes those
+changes for originals.
 
 Gain mapping (derivation; frames body FRD, gains per axis). PX4's inner loops are
 
@@ -46,11 +53,16 @@ for SIH, which DESIGN §8 measured to within 2 %).
 """
 from __future__ import annotations
 
+import itertools
+import json
 import logging
 import math
+import os
 import struct
+import tempfile
 import threading
-from typing import Dict, Optional
+import time
+from typing import Dict, Optional, Union
 
 import numpy as np
 
@@ -116,18 +128,128 @@ def _f32(v: float) -> float:
     return struct.unpack("<f", struct.pack("<f", float(v)))[0]
 
 
-class ParamClient:
-    """Set/get PX4 parameters over ``link`` (module docstring). Thread-safe."""
+ORIGINALS_FORMAT = "px4-bridge-originals/1"
+_STORE_IDS = itertools.count()
 
-    def __init__(self, link: MavLink, *, rate_hz: float = 20.0, timeout: float = 0.5, retries: int = 5):
+
+class OriginalsStore:
+    """The original values of the parameters changed on one vehicle, mirrored to ``path``.
+
+    The file (JSON, written atomically: temporary file, fsync, rename) holds ``format``,
+    ``url``, ``system``/``component`` of the autopilot, ``pid`` and ``params`` {name: value};
+    it exists exactly while some parameter is changed and not yet restored. An existing
+    file at an explicit ``path`` is loaded on creation (a previous session that did not
+    finish): its values stay the originals. ``path`` None: a fresh file name in the
+    temporary folder. Thread-safe."""
+
+    def __init__(self, path: Optional[str] = None):
+        if path is None:  # a fresh name: a default store never takes another session's file for its own
+            path = os.path.join(tempfile.gettempdir(), f"px4_bridge-originals-{os.getpid()}-{next(_STORE_IDS)}-"
+                                f"{int(time.time() * 1e3)}.json")
+        self.path = os.path.abspath(path)
+        self.meta = {}
+        self.values: Dict[str, float] = {}
+        self._lock = threading.RLock()
+        if os.path.exists(self.path):
+            data = read_originals(self.path)
+            self.values, self.meta = dict(data["params"]), {k: data.get(k) for k in ("url", "system", "component")}
+            if self.values:
+                log.warning("px4: %s holds the originals of %d parameter(s) a previous session left changed (%s); "
+                            "they are kept as the originals and restored at the end", self.path, len(self.values),
+                            ", ".join(sorted(self.values)))
+
+    def __contains__(self, name) -> bool:
+        return name in self.values
+
+    def __len__(self) -> int:
+        return len(self.values)
+
+    def snapshot(self) -> Dict[str, float]:
+        with self._lock:
+            return dict(self.values)
+
+    def remember(self, name: str, value: float, link=None):
+        """Record ``name``'s original (unless one is recorded) and write the file; returns
+        only once the file is on disk."""
+        with self._lock:
+            if name in self.values:
+                return
+            self.values[name] = float(value)
+            if link is not None and not self.meta.get("url"):
+                self.meta = {"url": link.url, "system": link.target_system, "component": link.target_component}
+            first = len(self.values) == 1
+            self._write()
+        if first:
+            log.info("px4: originals of the parameters changed are kept in %s (after a crash: python -m "
+                     "px4_bridge.restore %s)", self.path, self.path)
+
+    def forget(self, name: str):
+        with self._lock:
+            if self.values.pop(name, None) is not None:
+                self._write()
+
+    def _write(self):
+        if not self.values:
+            try:
+                os.unlink(self.path)
+            except FileNotFoundError:
+                pass
+            return
+        folder = os.path.dirname(self.path)
+        os.makedirs(folder, exist_ok=True)
+        data = {"format": ORIGINALS_FORMAT, "url": self.meta.get("url"), "system": self.meta.get("system"),
+                "component": self.meta.get("component"), "pid": os.getpid(), "time": time.time(),
+                "params": self.values}
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-originals-", suffix=".json")
+        try:
+            with os.fdopen(fd, "w") as f:
+                json.dump(data, f, indent=1, sort_keys=True)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, self.path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+
+def read_originals(path: str) -> dict:
+    """Read and check an originals file; ``ValueError`` naming the file on any problem."""
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable originals file ({e})") from None
+    if not isinstance(data, dict) or data.get("format") != ORIGINALS_FORMAT:
+        raise ValueError(f"{path}: not a {ORIGINALS_FORMAT} file")
+    params = data.get("params")
+    if not isinstance(params, dict) or not all(isinstance(k, str) and isinstance(v, (int, float))
+                                               and not isinstance(v, bool) and math.isfinite(v)
+                                               for k, v in params.items()):
+        raise ValueError(f"{path}: params must map names to finite numbers")
+    return data
+
+
+class ParamClient:
+    """Set/get PX4 parameters over ``link`` (module docstring). Thread-safe.
+
+    ``originals``: an :class:`OriginalsStore`, a file path for one, or None (a store in the
+    temporary folder). ``original`` is a snapshot of the values waiting to be restored."""
+
+    def __init__(self, link: MavLink, *, rate_hz: float = 20.0, timeout: float = 0.5, retries: int = 5,
+                 originals: Union[OriginalsStore, str, None] = None):
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         self.link, self.period, self.timeout, self.retries = link, 1.0 / rate_hz, timeout, retries
-        self.original: Dict[str, float] = {}
+        self.store = originals if isinstance(originals, OriginalsStore) else OriginalsStore(originals)
         self.current: Dict[str, float] = {}
-        self.sent = self.resent = 0
+        self.sent = self.resent = self.skipped = 0
         self._lock = threading.RLock()
         self._last_send = -math.inf
+
+    @property
+    def original(self) -> Dict[str, float]:
+        return self.store.snapshot()
 
     def _pace(self):
         clock = self.link.clock
@@ -157,55 +279,82 @@ class ParamClient:
                     return v
             raise ParamError(f"no PARAM_VALUE for {name} after {self.retries + 1} requests")
 
-    def set(self, name: str, value: float) -> float:
-        """Set ``name`` and return the confirmed value; remembers the original first."""
+    @staticmethod
+    def _wire(name: str, value: float) -> tuple:
         spec = px4.PARAMS.get(name)
         is_int = spec is not None and spec.is_int
+        return is_int, (float(round(value)) if is_int else _f32(value))
+
+    @staticmethod
+    def _same(got: float, want: float) -> bool:
+        return math.isclose(got, want, rel_tol=1e-6, abs_tol=1e-9)
+
+    def set(self, name: str, value: float) -> float:
+        """Set ``name`` and return the confirmed value. A value PX4 already holds is not sent;
+        before the first change the original is read and stored (on disk) first."""
+        is_int, want = self._wire(name, value)
         with self._lock:
-            if name not in self.original:
-                self.original[name] = self.get(name)
-            want = float(round(value)) if is_int else _f32(value)
-            for attempt in range(self.retries + 1):
-                self._pace()
-                seq0 = self.link._seq
-                if is_int:
-                    wire, ptype = struct.unpack("<f", struct.pack("<i", int(want)))[0], M.MAV_PARAM_TYPE_INT32
-                else:
-                    wire, ptype = want, M.MAV_PARAM_TYPE_REAL32
-                self.link.send("param_set", self.link.target_system, self.link.target_component, name.encode(),
-                               wire, ptype)
-                self.sent += 1
-                self.resent += attempt > 0
-                got = self._wait_value(name, seq0)
-                if got is not None and math.isclose(got, want, rel_tol=1e-6, abs_tol=1e-9):
-                    self.current[name] = got
-                    return got
-                log.debug("PARAM_SET %s=%g: %s (try %d)", name, want,
-                          "no answer" if got is None else f"vehicle has {got:g}", attempt + 1)
-            raise ParamError(f"could not set {name} to {want:g}: not confirmed after {self.retries + 1} tries")
+            held = self.current.get(name)
+            if held is None:
+                held = self.get(name)
+            if self._same(held, want):
+                self.skipped += 1
+                log.debug("PARAM %s already %g: not sent", name, want)
+                return held
+            self.store.remember(name, held, self.link)  # on disk before the PARAM_SET (no-op if recorded)
+            return self._write(name, want, is_int)
+
+    def _write(self, name: str, want: float, is_int: bool) -> float:
+        for attempt in range(self.retries + 1):
+            self._pace()
+            seq0 = self.link._seq
+            if is_int:
+                wire, ptype = struct.unpack("<f", struct.pack("<i", int(want)))[0], M.MAV_PARAM_TYPE_INT32
+            else:
+                wire, ptype = want, M.MAV_PARAM_TYPE_REAL32
+            self.link.send("param_set", self.link.target_system, self.link.target_component, name.encode(),
+                           wire, ptype)
+            self.sent += 1
+            self.resent += attempt > 0
+            got = self._wait_value(name, seq0)
+            if got is not None and self._same(got, want):
+                self.current[name] = got
+                return got
+            log.debug("PARAM_SET %s=%g: %s (try %d)", name, want,
+                      "no answer" if got is None else f"vehicle has {got:g}", attempt + 1)
+        raise ParamError(f"could not set {name} to {want:g}: not confirmed after {self.retries + 1} tries")
 
     def set_many(self, values: Dict[str, float]) -> Dict[str, float]:
         return {k: self.set(k, v) for k, v in values.items()}
 
     def restore(self) -> list:
-        """Write back every remembered original; returns the names that failed (logged)."""
-        failed = []
+        """Write back every remembered original (each logged); returns the names that failed
+        (logged too, with the file that still holds them)."""
+        failed, done = [], []
         with self._lock:
-            for name, v in list(self.original.items()):
-                if self.current.get(name) == v:
-                    self.original.pop(name)
+            for name, v in sorted(self.store.snapshot().items()):
+                is_int, want = self._wire(name, v)
+                held = self.current.get(name)
+                if held is not None and self._same(held, want):
+                    self.store.forget(name)
                     continue
                 if failed and self.link.estimate_age() > 1.0:  # the link is down: do not wait out every name
                     failed.append(name)
                     continue
                 try:
-                    self.set(name, v)
-                    self.original.pop(name)
+                    self._write(name, want, is_int)
+                    self.store.forget(name)
+                    done.append(f"{name}={want:g}" + ("" if held is None else f" (was {held:g})"))
                 except (ParamError, OSError, RuntimeError) as e:
                     log.error("could not restore %s to %g: %s", name, v, e)
                     failed.append(name)
-        if not failed:
-            log.info("parameters restored")
+        if done:
+            log.info("px4: parameters restored: %s", ", ".join(done))
+        if failed:
+            log.error("px4: parameters NOT restored: %s; their originals are in %s (python -m px4_bridge.restore %s)",
+                      ", ".join(failed), self.store.path, self.store.path)
+        elif done:
+            log.info("px4: every changed parameter is back to its original")
         return failed
 
     def __enter__(self):

@@ -109,6 +109,7 @@ class Px4Peer:
         self.history = []        # (t, what): first setpoint, mode changes, arming, in order
         self.gcs_heartbeats = 0
         self.type_masks = {}     # SET_ATTITUDE_TARGET type_mask -> messages received
+        self.param_sets = {}     # parameter name -> PARAM_SETs received
         self.telemetry_enabled = True
         self.rates = dict(DEFAULT_RATES)
         self._next = {k: 0.0 for k in self.rates}
@@ -156,6 +157,10 @@ class Px4Peer:
     @property
     def mode_name(self) -> str:
         return px4.mode_name(*self.mode)
+
+    def drop(self, direction: str, msg_type: str, count: int = 1, skip: int = 0, **fields):
+        """Test hook: drop chosen messages exactly (``peer_link.PeerEndpoint.drop``); call after ``start``."""
+        self.ep.drop(direction, msg_type, count, skip, **fields)
 
     def mute(self, downlink: Optional[bool] = None, uplink: Optional[bool] = None):
         """Test hook: drop every packet to (downlink) / from (uplink) the companion."""
@@ -330,6 +335,7 @@ class Px4Peer:
 
     def _param_set(self, m):
         name = m.param_id
+        self.param_sets[name] = self.param_sets.get(name, 0) + 1
         if name not in self.params:
             return self._statustext(f"[pm] unknown param: {name}", M.MAV_SEVERITY_ERROR)
         if px4.PARAMS[name].is_int:  # PX4 copies the 4 bytes: integers must come bytewise

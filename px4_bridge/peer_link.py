@@ -3,10 +3,14 @@
 Bound to ``127.0.0.1:local_port`` and sending to ``127.0.0.1:remote_port`` (PX4's offboard
 link: it listens on 14580 and sends to 14540), then to whoever last wrote to it, as PX4
 does; any address other than 127.0.0.1 is refused, both when configured and when a packet
-arrives. Faults, for tests, are applied per datagram in both directions from a seeded RNG:
-``loss`` (probability), ``delay`` (s) and ``jitter`` (extra uniform delay in [0, jitter] s,
-which reorders packets); ``mute_downlink`` / ``mute_uplink`` drop everything one way.
-Times are vehicle seconds of the peer's clock.
+arrives. Faults, for tests, are applied per message in both directions: ``loss``
+(probability), ``delay`` (s) and ``jitter`` (extra uniform delay in [0, jitter] s, which
+reorders packets); ``mute_downlink`` / ``mute_uplink`` drop everything one way. Every
+(direction, message type) draws its losses from its own RNG seeded from ``seed``, and the
+jitter from another, so whether the k-th PARAM_SET is lost depends only on ``seed`` and k,
+never on how much telemetry the timing of the run let through before it. :meth:`drop`
+removes chosen messages exactly (e.g. "the first PARAM_SET of MC_ROLL_P"), for tests that
+must not depend on chance at all. Times are vehicle seconds of the peer's clock.
 """
 from __future__ import annotations
 
@@ -32,8 +36,10 @@ class PeerEndpoint:
         for name, port in (("remote_port", remote_port), ("local_port", local_port)):
             if not (isinstance(port, int) and 0 <= port < 65536) or (name == "remote_port" and port == 0):
                 raise ValueError(f"{name} must be a UDP port number, got {port!r}")
-        self.loss, self.delay, self.jitter = loss, delay, jitter
-        self.rng = random.Random(seed)
+        self.loss, self.delay, self.jitter, self.seed = loss, delay, jitter, seed
+        self.rng = random.Random(f"{seed}/jitter")
+        self._loss_rngs = {}
+        self.rules = []
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((HOST, local_port))
         self.sock.setblocking(False)
@@ -43,7 +49,37 @@ class PeerEndpoint:
         self.dec.robust_parsing = True
         self._in, self._out, self._n = [], [], 0
         self.mute_downlink = self.mute_uplink = False
-        self.stats = {"sent": 0, "received": 0, "dropped_out": 0, "dropped_in": 0, "foreign": 0}
+        self.stats = {"sent": 0, "received": 0, "dropped_out": 0, "dropped_in": 0, "foreign": 0, "dropped_rule": 0}
+
+    def drop(self, direction: str, msg_type: str, count: int = 1, skip: int = 0, **fields):
+        """Drop ``count`` messages of ``msg_type`` going ``direction`` ("in": from the companion,
+        "out": to it) whose ``fields`` match (e.g. ``param_id="MC_ROLL_P"``), after letting
+        ``skip`` matching ones through."""
+        if direction not in ("in", "out"):
+            raise ValueError(f"direction must be 'in' or 'out', got {direction!r}")
+        self.rules.append({"dir": direction, "type": msg_type.upper(), "fields": fields, "skip": int(skip),
+                           "count": int(count), "dropped": 0})
+
+    def _ruled(self, direction: str, msg) -> bool:
+        for r in self.rules:
+            if r["dir"] != direction or r["type"] != msg.get_type() or r["dropped"] >= r["count"]:
+                continue
+            if all(_field(msg, k) == v for k, v in r["fields"].items()):
+                if r["skip"] > 0:
+                    r["skip"] -= 1
+                    return False
+                r["dropped"] += 1
+                self.stats["dropped_rule"] += 1
+                return True
+        return False
+
+    def _lost(self, direction: str, mtype: str) -> bool:
+        if not self.loss:
+            return False
+        rng = self._loss_rngs.get((direction, mtype))
+        if rng is None:
+            rng = self._loss_rngs[direction, mtype] = random.Random(f"{self.seed}/{direction}/{mtype}")
+        return rng.random() < self.loss
 
     @property
     def port(self) -> int:
@@ -56,7 +92,7 @@ class PeerEndpoint:
         """Queue ``msg`` (a pymavlink message object) for sending."""
         buf = msg.pack(self.enc)
         self.enc.seq = (self.enc.seq + 1) % 256  # pack() leaves it to send(); a lost packet leaves a gap
-        if self.mute_downlink or (self.loss and self.rng.random() < self.loss):
+        if self.mute_downlink or self._ruled("out", msg) or self._lost("out", msg.get_type()):
             self.stats["dropped_out"] += 1
             return
         self._n += 1
@@ -74,24 +110,27 @@ class PeerEndpoint:
             if addr[0] != HOST:
                 self.stats["foreign"] += 1
                 continue
-            if self.mute_uplink or (self.loss and self.rng.random() < self.loss):
-                self.stats["dropped_in"] += 1
-                continue
-            self.dest = addr  # answer whoever writes to us, like PX4
-            self._n += 1
-            heapq.heappush(self._in, (now + self._lag(), self._n, data))
-        msgs = []
-        while self._in and self._in[0][0] <= now:
-            data = heapq.heappop(self._in)[2]
             try:
                 got = self.dec.parse_buffer(data)
             except mavlink.MAVError as e:
                 log.debug("bad packet: %s", e)
                 continue
+            kept = 0
             for m in got or ():
-                if m.get_type() != "BAD_DATA":
-                    self.stats["received"] += 1
-                    msgs.append(m)
+                if m.get_type() == "BAD_DATA":
+                    continue
+                if self.mute_uplink or self._ruled("in", m) or self._lost("in", m.get_type()):
+                    self.stats["dropped_in"] += 1
+                    continue
+                kept += 1
+                self._n += 1
+                heapq.heappush(self._in, (now + self._lag(), self._n, m))
+            if kept:
+                self.dest = addr  # answer whoever writes to us, like PX4
+        msgs = []
+        while self._in and self._in[0][0] <= now:
+            msgs.append(heapq.heappop(self._in)[2])
+            self.stats["received"] += 1
         return msgs
 
     def flush(self, now: float):
@@ -105,3 +144,10 @@ class PeerEndpoint:
 
     def close(self):
         self.sock.close()
+
+
+def _field(msg, name: str):
+    v = getattr(msg, name, None)
+    if isinstance(v, (bytes, bytearray)):
+        v = v.decode(errors="replace")
+    return v.rstrip("\x00") if isinstance(v, str) else v

@@ -22,7 +22,8 @@ from metatune_torch.vehicles import SIH_QUADX
 torch.set_num_threads(1)
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FINAL = re.compile(r"^eval: backend=(\w+) mean_rmse_baseline=(\S+) mean_rmse_policy=(\S+) "
-                   r"crashes_baseline=(\d+) crashes_policy=(\d+) rmse_4ms_rel_change=(\S+)$")
+                   r"crashes_baseline=(\d+) crashes_policy=(\d+) rmse_2ms_rel_change=(\S+) "
+                   r"rmse_3ms_rel_change=(\S+) rmse_4ms_rel_change=(\S+)$")
 
 
 def _art(gains=DEFAULT_GAINS, mode="test"):
@@ -146,12 +147,13 @@ def test_evaluate_end_to_end(tmp_path, capsys):
     ev = _evaluate_module()
     out = tmp_path / "run"
     summary = ev.run(cfg, str(out))
-    for f in ("table2.md", "table2.csv", "flights.csv", "summary.json", "error_circle_2d.png", "error_figure8.png"):
+    for f in ("table2.md", "table2.csv", "flights.csv", "summary.json", "error_circle_2d.png", "error_figure8.png",
+              "gains_circle_2d.png", "gains_figure8.png"):
         assert (out / f).is_file(), f
     m = FINAL.match(summary["final_line"])
     assert m and m.group(1) == "sim"
     assert int(m.group(4)) + int(m.group(5)) <= 4
-    float(m.group(2)), float(m.group(3)), float(m.group(6))
+    float(m.group(2)), float(m.group(3)), float(m.group(8))
     assert len(summary["flights"]) == 2 * 2
     assert "adj_fixed_lag (gains J=1, pol.pt)" in (out / "table2.md").read_text()
 

@@ -65,11 +65,12 @@ def test_peer_failsafe_when_setpoints_stop(pair):
     peer, link = pair
     session, _, _ = _session(link, prestream_s=0.2)
     session.enter()  # its streamer stops here: nothing keeps the offboard signal alive
-    t0 = time.monotonic()
-    link.wait_for(lambda: peer.mode_name == "AUTO.LOITER", 2.5, "offboard-loss failsafe")
-    dt = time.monotonic() - t0
-    assert 0.9 <= dt <= 1.6, dt  # COM_OF_LOSS_T = 1 s after the last setpoint
-    assert any("offboard signal lost" in e for _, e in peer.events) and peer.armed
+    link.wait_for(lambda: peer.mode_name == "AUTO.LOITER", 10.0, "offboard-loss failsafe")
+    # COM_OF_LOSS_T = 1 s after the last setpoint, in the peer's own (vehicle) time: a loaded
+    # machine slows the peer down but does not change this
+    t_fs = [t for t, e in peer.events if "offboard signal lost" in e]
+    assert t_fs and 1.0 <= t_fs[0] - peer.sp_time <= 1.0 + 2 * peer.dt + 1e-3, (t_fs, peer.sp_time)
+    assert peer.armed
     link.disarm()
 
 
@@ -91,7 +92,7 @@ def test_bridge_lands_on_telemetry_loss_and_restores_params_later(pair):
     t0 = time.monotonic()
     with pytest.raises(TelemetryLost) as e:
         loop.run(OnlineController(_artefact(), 1), chunk)
-    assert time.monotonic() - t0 < 1.5 and e.value.action == "AUTO.LAND"
+    assert time.monotonic() - t0 < 3.0 and e.value.action == "AUTO.LAND"  # long before the 4 s chunk's end
     assert not session.leave(e.value.action, str(e.value))  # the ack cannot come back ...
     assert peer.mode_name == "AUTO.LAND"  # ... but the command got through
     assert params.original  # not restored while the link is down
@@ -162,49 +163,65 @@ def test_hydra_backend_config_takes_the_url_from_the_px4_block():
     assert backend.cfg.mode in ("rates", "attitude")
 
 
-@pytest.fixture(scope="module")
-def peer_process():
-    """A PX4-like peer in its own process (own GIL and CPU, like PX4), on a time scale the
-    machine can keep up with for both it and the bridge (``testing.calibrated_time_scale``)."""
-    scale = calibrated_time_scale()
+def _peer_process(scale):
+    """A PX4-like peer in its own process (own GIL and CPU, like PX4) on time scale ``scale``."""
     port = free_udp_port()
     cmd = [sys.executable, "-m", "px4_bridge.peer", "--remote-port", str(port), "--local-port", str(free_udp_port()),
            "--rate", "125", "--time-scale", str(scale), "--boot-delay", "0.3", "--duration", "60",
            "--est-bias", "0.05", "-0.03", "0.0"] + [a for k, v in FAST.items() for a in ("--param", f"{k}={v}")]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    return port, subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def _stop(proc):
+    proc.terminate()
     try:
-        yield port, scale, proc
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        proc.wait(5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
 
 
-def test_closed_loop_circle_through_px4_backend(peer_process):
-    port, scale, proc = peer_process
-    backend = PX4Backend(url=f"udpin:127.0.0.1:{port}", time_scale=scale, connect_timeout=40.0 * scale,
-                         settle_s=0.3, prestream_s=0.3, mode="rates")
+def test_closed_loop_circle_through_px4_backend(tmp_path):
+    """The flight's deadlines are in vehicle time, and vehicle time is slowed down until the
+    machine keeps the schedule: the first try runs at the time scale measured now
+    (``testing.calibrated_time_scale``); a try the bridge itself reports as not kept up
+    (``aborted:late_ticks``, or over 30 % of its ticks late) is the machine's doing, not the
+    controller's, and is flown again at half the scale (at most 3 tries). The tracking
+    assertions apply to a flight that kept its schedule, so they do not depend on the load."""
+    scale = calibrated_time_scale()
     tasks = make_tasks(["circle_2d"], [2.0], [WindProfile()], 500, dt=0.01, altitude=1.0, size=2.0)
-    try:
-        log = backend.fly(_artefact(), tasks)
-        link = backend.link
-        assert not link.armed and link.mode_name == "AUTO.LAND"
-        assert ParamClient(link).get("MC_ROLLRATE_P") == pytest.approx(0.15)  # restored
-    finally:
-        backend.close()
-    info = log.info
-    assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
-    assert not bool(log.crashed[0]) and info["aborted"] is None and info["truth_source"] == "hil_state_quaternion"
+    tries = []
+    for _ in range(3):
+        port, proc = _peer_process(scale)
+        backend = PX4Backend(url=f"udpin:127.0.0.1:{port}", time_scale=scale, connect_timeout=40.0 * scale,
+                             settle_s=0.3, prestream_s=0.3, mode="rates", originals_file=str(tmp_path / "o.json"))
+        try:
+            log = backend.fly(_artefact(), tasks)
+            link = backend.link
+            assert not link.armed and link.mode_name == "AUTO.LAND"
+            assert ParamClient(link).get("MC_ROLLRATE_P") == pytest.approx(0.15)  # restored
+        finally:
+            backend.close()
+            alive = proc.poll() is None
+            _stop(proc)
+        assert alive, proc.stderr.read() if proc.stderr else ""
+        info = log.info
+        tries.append((scale, log.status[0], info["overruns"], info["ticks"]))
+        if log.status[0] != "aborted:late_ticks" and info["overruns"] < 0.3 * info["ticks"]:
+            break
+        scale /= 2.0
+    else:
+        pytest.fail(f"the machine did not keep the companion loop's schedule at any time scale: {tries}")
+    assert log.status == ["ok"] and not bool(log.crashed[0]) and info["aborted"] is None, tries
+    assert info["truth_source"] == "hil_state_quaternion"
     rmse_truth, rmse_est = info["rmse_truth"][0], info["rmse_est"][0]
-    timing = (info["overruns"], info["ticks"], info["tick_late_ms"], scale)
+    timing = (info["overruns"], info["ticks"], info["tick_late_ms"], tries)
     assert rmse_truth < 0.35 and rmse_est < 0.4, (rmse_truth, rmse_est, timing)
-    assert info["overruns"] < 0.3 * info["ticks"], timing  # else the time scale did not hold
     # the peer's estimate is biased by 5.8 cm: the two errors must differ, truth is the real one
     assert 0.03 < info["est_truth_gap_rmse"][0] < 0.12
     assert torch.isfinite(log.pos).all() and log.gains.shape == (1, 500, 18)
     assert np.allclose(log.gains[0, :, 6:9].numpy(), np.asarray(DEFAULT_GAINS[6:9]))
+    assert not (tmp_path / "o.json").exists()  # every parameter given back
 
 
 def test_first_gains_of_a_policy_artefact():

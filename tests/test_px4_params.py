@@ -51,25 +51,46 @@ def test_set_confirm_and_restore(pair):
     assert peer.params["MC_ROLL_P"] == 6.5 and peer.params["COM_OBL_RC_ACT"] == 0.0 and not pc.original
 
 
-def test_retries_through_packet_loss():
-    peer, link = None, None
-    for _ in range(3):  # the handshake itself can lose the first HEARTBEATs: a few tries
+def test_retries_through_packet_loss(pair):
+    """Deterministic: exactly the chosen PARAM packets are lost (no RNG, no timing): the first
+    PARAM_SET of MC_ROLL_P on its way up, and PX4's answer to the first PARAM_SET of
+    MC_PITCH_P on its way down (its read's answer goes through). Both are resent and confirmed."""
+    peer, link = pair
+    peer.drop("in", "PARAM_SET", param_id="MC_ROLL_P")
+    peer.drop("out", "PARAM_VALUE", skip=1, param_id="MC_PITCH_P")  # skip: the answer to the read
+    pc = ParamClient(link, rate_hz=50.0, timeout=0.3, retries=5)
+    want = {"MC_ROLL_P": 7.0, "MC_PITCH_P": 7.5, "MC_YAW_P": 3.0, "MC_ROLLRATE_P": 0.2, "MC_PITCHRATE_P": 0.21}
+    assert pc.set_many(want) == pytest.approx(want, rel=1e-6)
+    assert all(peer.params[k] == pytest.approx(v, rel=1e-6) for k, v in want.items())
+    assert peer.ep.stats["dropped_rule"] == 2
+    assert pc.resent >= 2  # one resend per lost packet (more only if the machine stalled > 0.3 s)
+    assert peer.param_sets["MC_PITCH_P"] >= 2 and peer.param_sets["MC_YAW_P"] >= 1
+    assert pc.restore() == [] and peer.params["MC_ROLL_P"] == 6.5
+
+
+def test_random_loss_draws_per_message_type():
+    """The peer's random loss draws each (direction, message type) from its own seeded RNG:
+    whether the k-th PARAM_SET is lost does not depend on how much telemetry went before it."""
+    from pymavlink.dialects.v20 import common as mav
+    from px4_bridge.peer_link import PeerEndpoint
+
+    def param_fate(n_telemetry):
+        ep = PeerEndpoint(free_udp_port(), loss=0.3, seed=11)
         try:
-            peer, link = _pair(loss=0.25, jitter=0.03, seed=7)  # lost and reordered packets
-            break
-        except TimeoutError:
-            continue
-    assert link is not None
-    try:
-        pc = ParamClient(link, rate_hz=50.0, timeout=0.1, retries=15)
-        want = {"MC_ROLL_P": 7.0, "MC_PITCH_P": 7.5, "MC_YAW_P": 3.0, "MC_ROLLRATE_P": 0.2, "MC_PITCHRATE_P": 0.21}
-        assert pc.set_many(want) == pytest.approx(want, rel=1e-6)
-        assert all(peer.params[k] == pytest.approx(v, rel=1e-6) for k, v in want.items())
-        assert pc.resent > 0  # 25 % loss each way: some PARAM_SET or PARAM_VALUE was lost
-        assert pc.restore() == [] and peer.params["MC_ROLL_P"] == 6.5
-    finally:
-        link.close()
-        peer.stop()
+            enc = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+            fate = []
+            for k in range(40):
+                for _ in range(n_telemetry):
+                    ep.send(enc.attitude_encode(0, 0, 0, 0, 0, 0, 0), 0.0)
+                before = ep.stats["dropped_out"]
+                ep.send(enc.param_value_encode(b"MC_ROLL_P", 1.0, mav.MAV_PARAM_TYPE_REAL32, 1, 0), 0.0)
+                fate.append(ep.stats["dropped_out"] > before)
+            return fate
+        finally:
+            ep.close()
+
+    a, b = param_fate(0), param_fate(7)
+    assert a == b and 0 < sum(a) < len(a)
 
 
 def test_mismatch_is_retried_and_a_stuck_value_fails(pair, monkeypatch):

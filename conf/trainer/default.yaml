@@ -8,7 +8,8 @@ val_seed: 10000
 grad_clip: 1.0
 checkpoint_every: 20
 stop_after: null
-resume: null
+resume: null           # a run dir to continue (its config must match but for checkpoint.RESUME_MAY_CHANGE)
+overwrite: false       # true: replace the run already in the run dir (else train.py refuses it)
 path: eager            # eager | compiled
 figures_every: 50
 gauss_newton: false

@@ -10,11 +10,23 @@ embedded simulator (``sim``) and PX4 over MAVLink (``px4``) are interchangeable:
 
 The backend runs the artefact's ESO + geometric controller (``online.OnlineController``)
 against its own plant at the artefact's control period, tracking ``tasks.ref``.
+
+Optional, used where a backend has them: ``set_run_dir(path)`` (where to keep files beside
+the run, e.g. the PX4 bridge's parameter originals) and ``close()`` (give back what it
+holds: ``evaluate.py`` calls it on every exit). A backend that cannot fly at all raises
+:class:`BackendError` (a one-line, user-facing message); one that loses its vehicle part
+way returns the flights it has, with ``FlightLog.halt`` set.
+
+Flight status (``FlightLog.status``, per task): ``ok``; ``crash`` (the controller: the
+flight diverged); ``aborted:<reason>`` (not the controller's doing: ``link`` lost,
+``late_ticks`` the companion could not keep up, ``operator`` Ctrl-C, ``params`` PX4 did not
+take the gains, ``left_offboard`` PX4 took over, ``not_flown`` an earlier abort ended the
+flight). Aborted flights are neither averaged nor counted as crashes.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Protocol
+from typing import List, Optional, Protocol
 
 import torch
 
@@ -35,6 +47,8 @@ class FlightLog:
     gains     (B, N, 18) gains in use at each tick (None if not recorded)
     crashed   (B,) bool;  crash_step (B,) long, first flagged tick (N if none)
     info      free-form per-backend notes (e.g. telemetry rates, dropped packets)
+    status    per task "ok" | "crash" | "aborted:<reason>" (module docstring); None: from ``crashed``
+    halt      None, or why the backend cannot fly any further batch (e.g. the link was lost)
     """
 
     t: torch.Tensor
@@ -46,6 +60,22 @@ class FlightLog:
     pos_est: Optional[torch.Tensor] = None
     gains: Optional[torch.Tensor] = None
     info: Optional[dict] = None
+    status: Optional[List[str]] = None
+    halt: Optional[str] = None
+
+    def statuses(self) -> List[str]:
+        """Per-task status (``status``, or ``crash``/``ok`` from ``crashed``)."""
+        if self.status is not None:
+            return list(self.status)
+        return ["crash" if bool(c) else "ok" for c in self.crashed]
+
+
+class BackendError(RuntimeError):
+    """The backend cannot fly (vehicle unreachable, link lost); the message is for the user."""
+
+
+def is_aborted(status: str) -> bool:
+    return status.startswith("aborted:")
 
 
 class Backend(Protocol):

@@ -22,9 +22,14 @@ roll/pitch torque authority ≈ 2 N·m at hover thrust), force in world NED, tor
   for the SIH quad-X with gains whose rotational ESO respects its 50 ms motor lag.
 
 Per flight: position RMSE ``sqrt(mean_k ‖p_k − p_ref,k‖²)`` (m) over the whole flight,
-ground truth of the backend; a crashed flight has no RMSE (reported as ``crash``, never
-averaged). Per cell and method: mean ± sample std (ddof = 1; 0 for one flight) over the
-flights that did not crash, and the crash count.
+ground truth of the backend, and a status: ``ok``, ``crash`` (the controller diverged: no
+RMSE, never averaged) or ``aborted:<reason>`` (the flight was cut short by something that is
+not the controller: link loss, a companion that could not keep up, Ctrl-C, ...; no RMSE,
+neither averaged nor counted as a crash; ``evaluation.backend``). Per cell and method: mean
+± sample std (ddof = 1; 0 for one flight) over the ``ok`` flights, the crash and abort counts.
+
+A grid that cannot finish (the backend lost its vehicle, Ctrl-C) returns what was flown:
+every flight it did not fly is ``aborted:not_flown`` and ``GridResult.halted`` says why.
 """
 from __future__ import annotations
 
@@ -36,6 +41,7 @@ from typing import Dict, List, Optional, Sequence
 import torch
 
 from ..artefact import Artefact
+from .backend import BackendError, is_aborted
 from ..disturbances import WindProfile, sample_disturbance
 from ..tasks import KINDS, SensorNoise, TaskBatch, make_tasks
 
@@ -117,8 +123,9 @@ def _seq(field_name, v):
 
 @dataclass
 class Flight:
-    """One flight's result. rmse m (None if crashed); rmse_est m against the backend's own
-    position estimate (None if crashed or not logged); crash_step first flagged tick."""
+    """One flight's result. rmse m (None unless ok); rmse_est m against the backend's own
+    position estimate (None unless ok, or not logged); crash_step first flagged tick;
+    status ok | crash | aborted:<reason> (None: from ``crashed``)."""
 
     speed: float
     wind_level: int
@@ -129,14 +136,31 @@ class Flight:
     crash_step: int
     rmse: Optional[float]
     rmse_est: Optional[float] = None
+    status: Optional[str] = None
+
+    def __post_init__(self):
+        if self.status is None:
+            self.status = "crash" if self.crashed else "ok"
+        if self.status not in ("ok", "crash") and not is_aborted(self.status):
+            raise ValueError(f"flight status must be ok, crash or aborted:<reason>, got {self.status!r}")
+        self.crashed = self.status == "crash"
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    @property
+    def aborted(self) -> bool:
+        return is_aborted(self.status)
 
 
 @dataclass
 class GridResult:
     """All flights, plus the error time series of the plotted flights.
 
-    traces[(kind, method)] = {"t": (N,), "err": (N, 3) p − p_ref world NED m, "crash_step": int}
-    for the flight at ``trace_cell`` speed and wind level and the first seed.
+    traces[(kind, method)] = {"t": (N,), "err": (N, 3) p − p_ref world NED m, "crash_step": int,
+    "crashed": bool, "status": str, "gains": (N, 18) or None} for the flight at ``trace_cell``
+    speed and wind level and the first seed. ``halted``: why the grid stopped early (None: it did not).
     """
 
     spec: GridSpec
@@ -145,6 +169,7 @@ class GridResult:
     backend: str
     traces: dict = field(default_factory=dict)
     trace_cell: tuple = ()
+    halted: Optional[str] = None
 
 
 def cell_tasks(cells: Sequence[tuple], seeds: Sequence[int], n_steps: int, dt: float,
@@ -173,50 +198,110 @@ def flight_rmse(pos: torch.Tensor, pos_ref: torch.Tensor) -> torch.Tensor:
     return (pos - pos_ref).pow(2).sum(-1).mean(-1).sqrt()
 
 
-def run_grid(backend, artefacts: Dict[str, Artefact], spec: GridSpec, noise: SensorNoise = SensorNoise(),
-             labels: Optional[Dict[str, str]] = None, progress: bool = True) -> GridResult:
-    """Fly every cell × seed with each artefact (``{"baseline": a, "policy": b}``)."""
-    from tqdm import tqdm
-
+def _check_artefacts(artefacts: Dict[str, Artefact]) -> float:
+    """Validate each artefact (labelled by its method) and return the common control period."""
+    for m, a in artefacts.items():
+        a.validate(m)
     dts = {m: a.dt for m, a in artefacts.items()}
     dt = next(iter(dts.values()))
     for m, d in dts.items():
         if not math.isclose(d, dt, rel_tol=0, abs_tol=1e-12):
             raise ValueError(f"{m}.dt ({d} s) differs from the other artefact's control period ({dt} s); "
                              "both must be flown at the same rate")
+    return dt
+
+
+def run_grid(backend, artefacts: Dict[str, Artefact], spec: GridSpec, noise: SensorNoise = SensorNoise(),
+             labels: Optional[Dict[str, str]] = None, progress: bool = True) -> GridResult:
+    """Fly every cell × seed with each artefact (``{"baseline": a, "policy": b}``).
+
+    Every artefact is validated first (``Artefact.validate``, errors name the method).
+    A Ctrl-C, a ``FlightLog.halt`` or a :class:`BackendError` after the first flight stop the
+    grid: the result holds what was flown and ``halted`` says why (module docstring); a
+    ``BackendError`` before any flight is raised."""
+    from tqdm import tqdm
+
+    dt = _check_artefacts(artefacts)
     n_steps = max(1, int(round(spec.duration / dt)))
     cells, S = spec.cells, len(spec.seeds)
     trace_cell = (max(spec.speeds), max(spec.wind_levels))
     flights, traces = [], {}
+    halted = None
+    rows_of = lambda chunk: [(c, s) for c in chunk for s in spec.seeds]  # noqa: E731
+
+    def unflown(chunk, method, status):
+        for cell, seed in rows_of(chunk):
+            flights.append(Flight(speed=cell[0], wind_level=cell[1], kind=cell[2], seed=seed, method=method,
+                                  crashed=False, crash_step=0, rmse=None, status=status))
+
     bar = tqdm(total=len(cells), desc=f"grid ({backend.name})", unit="cell", disable=not progress)
     for c0 in range(0, len(cells), spec.cells_per_batch):
         chunk = cells[c0:c0 + spec.cells_per_batch]
+        if halted is not None:
+            for method in artefacts:
+                unflown(chunk, method, "aborted:not_flown")
+            continue
         tasks = cell_tasks(chunk, spec.seeds, n_steps, dt, noise)
+        n0 = len(flights)
         for method, art in artefacts.items():
-            fl = backend.fly(art, tasks)
-            rmse = flight_rmse(fl.pos, fl.pos_ref).tolist()
-            rmse_est = None if fl.pos_est is None else flight_rmse(fl.pos_est, fl.pos_ref).tolist()
-            for i, (cell, seed) in enumerate((c, s) for c in chunk for s in spec.seeds):
-                crashed = bool(fl.crashed[i])
-                flights.append(Flight(speed=cell[0], wind_level=cell[1], kind=cell[2], seed=seed, method=method,
-                                      crashed=crashed, crash_step=int(fl.crash_step[i]),
-                                      rmse=None if crashed else rmse[i],
-                                      rmse_est=None if crashed or rmse_est is None else rmse_est[i]))
-                if cell[:2] == trace_cell and seed == spec.seeds[0]:
-                    traces[cell[2], method] = {"t": fl.t.cpu(), "err": (fl.pos[i] - fl.pos_ref[i]).cpu(),
-                                               "crash_step": int(fl.crash_step[i]), "crashed": crashed}
-        n_crash = sum(f.crashed for f in flights[-len(chunk) * S * len(artefacts):])
-        log.info("cells %d-%d of %d flown (%d flights, %d crashed)", c0 + 1, c0 + len(chunk), len(cells),
-                 len(chunk) * S * len(artefacts), n_crash)
+            if halted is not None:
+                unflown(chunk, method, "aborted:not_flown")
+                continue
+            try:
+                fl = backend.fly(art, tasks)
+            except KeyboardInterrupt as e:  # Ctrl-C: keep what the backend flew (if it says) and stop
+                fl = getattr(e, "flight_log", None)
+                halted = "interrupted by the operator (Ctrl-C)"
+                log.error("grid: %s during %s's flight of cells %d-%d", halted, method, c0 + 1, c0 + len(chunk))
+                if fl is None:
+                    unflown(chunk, method, "aborted:operator")
+                    continue
+            except BackendError as e:
+                if not flights:
+                    raise
+                halted = str(e)
+                log.error("grid: %s; stopping with the flights flown so far", halted)
+                unflown(chunk, method, "aborted:not_flown")
+                continue
+            _record(fl, chunk, spec.seeds, method, flights, traces, trace_cell)
+            if fl.halt and halted is None:
+                halted = fl.halt
+                log.error("grid: %s; stopping with the flights flown so far", halted)
+        new = flights[n0:]
+        log.info("cells %d-%d of %d flown (%d flights: %d ok, %d crashed, %d aborted)", c0 + 1, c0 + len(chunk),
+                 len(cells), len(new), sum(f.ok for f in new), sum(f.crashed for f in new),
+                 sum(f.aborted for f in new))
         bar.update(len(chunk))
     bar.close()
     return GridResult(spec=spec, flights=flights, labels=dict(labels or {m: m for m in artefacts}),
-                      backend=backend.name, traces=traces, trace_cell=trace_cell)
+                      backend=backend.name, traces=traces, trace_cell=trace_cell, halted=halted)
+
+
+def _record(fl, chunk, seeds, method, flights, traces, trace_cell):
+    """Append the flights of one ``Backend.fly`` call (rows cell-major, as ``cell_tasks``)."""
+    status = fl.statuses()
+    rmse = flight_rmse(fl.pos, fl.pos_ref).tolist()
+    rmse_est = None if fl.pos_est is None else flight_rmse(fl.pos_est, fl.pos_ref).tolist()
+    for i, (cell, seed) in enumerate((c, s) for c in chunk for s in seeds):
+        st = status[i]
+        ok = st == "ok"
+        flights.append(Flight(speed=cell[0], wind_level=cell[1], kind=cell[2], seed=seed, method=method,
+                              crashed=st == "crash", crash_step=int(fl.crash_step[i]),
+                              rmse=rmse[i] if ok and math.isfinite(rmse[i]) else None,
+                              rmse_est=rmse_est[i] if ok and rmse_est is not None and math.isfinite(rmse_est[i])
+                              else None, status=st))
+        if ok and not math.isfinite(rmse[i]):  # a backend that says ok must have logged the whole flight
+            flights[-1].status, flights[-1].crashed = "crash", True
+        if cell[:2] == trace_cell and seed == seeds[0]:
+            traces[cell[2], method] = {"t": fl.t.cpu(), "err": (fl.pos[i] - fl.pos_ref[i]).cpu(),
+                                       "crash_step": int(fl.crash_step[i]), "crashed": st == "crash", "status": st,
+                                       "gains": None if fl.gains is None else fl.gains[i].detach().cpu()}
 
 
 @dataclass
 class CellStats:
-    """Aggregate of one (cell, method): RMSE mean and sample std (m) over non-crashed flights."""
+    """Aggregate of one (cell, method): RMSE mean and sample std (m) over its ``ok`` flights;
+    how many crashed and how many were aborted."""
 
     speed: float
     wind_level: int
@@ -226,45 +311,57 @@ class CellStats:
     n_crashed: int
     mean: Optional[float]
     std: Optional[float]
+    n_aborted: int = 0
 
 
 def aggregate(flights: Sequence[Flight]) -> Dict[tuple, CellStats]:
-    """``{(speed, wind_level, kind, method): CellStats}``; crashed flights are counted, not averaged."""
+    """``{(speed, wind_level, kind, method): CellStats}``; crashed and aborted flights are
+    counted, not averaged."""
     groups: Dict[tuple, List[Flight]] = {}
     for f in flights:
         groups.setdefault((f.speed, f.wind_level, f.kind, f.method), []).append(f)
     out = {}
     for key, fs in groups.items():
-        ok = [f.rmse for f in fs if not f.crashed]
+        ok = [f.rmse for f in fs if f.ok]
         mean = sum(ok) / len(ok) if ok else None
         std = None if not ok else (math.sqrt(sum((r - mean) ** 2 for r in ok) / (len(ok) - 1)) if len(ok) > 1 else 0.0)
-        out[key] = CellStats(*key, n_flights=len(fs), n_crashed=len(fs) - len(ok), mean=mean, std=std)
+        out[key] = CellStats(*key, n_flights=len(fs), n_crashed=sum(f.crashed for f in fs), mean=mean, std=std,
+                             n_aborted=sum(f.aborted for f in fs))
     return out
+
+
+HEADLINE_SPEEDS = (2.0, 3.0, 4.0)
+
+
+def rel_change(flights: Sequence[Flight], speed: float) -> tuple:
+    """``(mean policy RMSE / mean baseline RMSE − 1, number of pairs)`` at ``speed`` m/s over
+    the flights (same cell and seed) that both methods flew ``ok``: paired, so a method is
+    neither rewarded for crashing on the hard ones nor for an aborted flight (nan, 0 if none)."""
+    by = {(f.speed, f.wind_level, f.kind, f.seed, f.method): f for f in flights if f.speed == speed}
+    pairs = [(by[k[:4] + ("baseline",)].rmse, f.rmse) for k, f in by.items()
+             if k[4] == "policy" and k[:4] + ("baseline",) in by and f.ok and by[k[:4] + ("baseline",)].ok]
+    if not pairs:
+        return float("nan"), 0
+    b = sum(p[0] for p in pairs) / len(pairs)
+    p = sum(p[1] for p in pairs) / len(pairs)
+    return p / b - 1.0, len(pairs)
 
 
 def headline(flights: Sequence[Flight], methods: Sequence[str] = METHODS, speed: float = 4.0) -> dict:
     """The numbers of the final line.
 
-    mean_rmse_<m>: mean RMSE over method m's non-crashed flights (nan if none);
-    crashes_<m>: its number of crashed flights;
-    rmse_4ms_rel_change: (policy − baseline) / baseline of the mean RMSE at ``speed`` m/s over
-    the flights (same cell and seed) that neither method crashed — paired, so a method is not
-    rewarded for crashing on the hard ones (nan if there are none or no such speed).
+    mean_rmse_<m>: mean RMSE over method m's ok flights (nan if none);
+    crashes_<m> / aborted_<m>: its number of crashed / aborted flights;
+    rmse_<s>ms_rel_change for s = 2, 3, 4 m/s: :func:`rel_change` (policy / baseline − 1 of the
+    paired mean RMSE at that speed), with rmse_<s>ms_pairs. ``speed`` (default 4) is kept for
+    callers that ask for another speed: it adds rmse_<speed>ms_rel_change too.
     """
     out = {}
     for m in methods:
-        ok = [f.rmse for f in flights if f.method == m and not f.crashed]
+        ok = [f.rmse for f in flights if f.method == m and f.ok]
         out[f"mean_rmse_{m}"] = sum(ok) / len(ok) if ok else float("nan")
         out[f"crashes_{m}"] = sum(1 for f in flights if f.method == m and f.crashed)
-    by = {(f.speed, f.wind_level, f.kind, f.seed, f.method): f for f in flights if f.speed == speed}
-    pairs = [(by[k[:4] + ("baseline",)].rmse, f.rmse) for k, f in by.items()
-             if k[4] == "policy" and k[:4] + ("baseline",) in by
-             and not f.crashed and not by[k[:4] + ("baseline",)].crashed]
-    if pairs:
-        b = sum(p[0] for p in pairs) / len(pairs)
-        p = sum(p[1] for p in pairs) / len(pairs)
-        out["rmse_4ms_rel_change"] = (p - b) / b
-    else:
-        out["rmse_4ms_rel_change"] = float("nan")
-    out["rmse_4ms_pairs"] = len(pairs)
+        out[f"aborted_{m}"] = sum(1 for f in flights if f.method == m and f.aborted)
+    for s in dict.fromkeys(HEADLINE_SPEEDS + (float(speed),)):
+        out[f"rmse_{s:g}ms_rel_change"], out[f"rmse_{s:g}ms_pairs"] = rel_change(flights, s)
     return out

@@ -14,8 +14,14 @@ validates, logs and writes checkpoints and the artefact.
 
 Reliability: a task whose rollout diverges is reported and left out of that step's loss
 (its gradient is exactly zero, never NaN); a step whose gradient is still non-finite is
-skipped and logged. Task batches are drawn from ``seed + step``, validation tasks once
-from ``val_seed``, so a resumed run continues exactly where it stopped.
+skipped and logged; parameters that become non-finite end the run without a checkpoint of
+them. A run whose final validation RMSE is not finite, or whose every validation task
+crashed, exports nothing (``result["refused"]`` says why). Task batches are drawn from
+``seed + step``, validation tasks once from ``val_seed``, so a resumed run continues exactly
+where it stopped; it must have the settings it was started with (``checkpoint.config_diff``:
+only ``checkpoint.RESUME_MAY_CHANGE`` may differ). A run folder that already holds a run is
+refused unless resumed or ``trainer.overwrite=true`` (``checkpoint.protect_run_dir``).
+:func:`check_config` checks the composed config's values cheaply, before anything is built.
 """
 from __future__ import annotations
 
@@ -23,7 +29,7 @@ import logging
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Callable, Optional
 
 import torch
@@ -32,11 +38,13 @@ from tqdm.auto import tqdm
 
 from ..adjoint import adjoint_loss
 from ..artefact import Artefact
-from ..closed_loop import ClosedLoop
+from ..closed_loop import ClosedLoop, loop_settings
+from ..engines import PATHS
 from ..rollout import rollout
 from ..tasks import TaskBatch, TaskDistribution
 from ..gain_sources import PolicyGains
-from .checkpoint import load_checkpoint, save_checkpoint
+from .checkpoint import (RESUME_MAY_CHANGE, clean_temp_files, config_diff, load_checkpoint, protect_run_dir,
+                         save_checkpoint)
 from .gauss_newton import attenuation_hook, gauss_newton_matrix
 from .tb import TBLogger
 from .tunables import PolicyTunable
@@ -64,6 +72,7 @@ class TrainerConfig:
     checkpoint_every: int = 20
     stop_after: Optional[int] = None
     resume: Optional[str] = None
+    overwrite: bool = False
     path: str = "eager"
     figures_every: int = 50
     gauss_newton: bool = False
@@ -79,6 +88,84 @@ class TrainerConfig:
             raise ValueError(f"trainer.grad_clip must be >= 0 (0 = off), got {self.grad_clip!r}")
         if self.stop_after is not None and not (isinstance(self.stop_after, int) and self.stop_after >= 1):
             raise ValueError(f"trainer.stop_after must be null or an integer >= 1, got {self.stop_after!r}")
+        if not (isinstance(self.grad_clip, (int, float)) and math.isfinite(self.grad_clip)):
+            raise ValueError(f"trainer.grad_clip must be finite, got {self.grad_clip!r}")
+        if self.path not in PATHS:
+            raise ValueError(f"trainer.path must be one of {list(PATHS)}, got {self.path!r}")
+        for name in ("overwrite", "gauss_newton", "progress"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"trainer.{name} must be true or false, got {getattr(self, name)!r}")
+        if not (isinstance(self.gn_rel_eps, (int, float)) and math.isfinite(self.gn_rel_eps) and self.gn_rel_eps > 0):
+            raise ValueError(f"trainer.gn_rel_eps must be a finite number > 0, got {self.gn_rel_eps!r}")
+        if self.resume is not None and not (isinstance(self.resume, str) and self.resume.strip()):
+            raise ValueError(f"trainer.resume must be null or a run folder, got {self.resume!r}")
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def check_config(cfg: dict):
+    """Check the values of a composed training config (a plain dict: ``OmegaConf.to_container``)
+    that are cheap to check, before anything is built; raises ``ValueError`` naming the field.
+    Covers mode, seed, dt, dtype, threads, trainer.*, policy.*, optimizer.* (finite numbers,
+    lr > 0), gain_bounds and eso; the task, vehicle and loss groups are checked by their own
+    classes when ``build_trainer`` instantiates them (also before any rollout)."""
+    from ..gains import GainBounds
+    from ..observer import ESOShape
+
+    if cfg.get("mode") not in MODES:
+        raise ValueError(f"mode must be one of {list(MODES)}, got {cfg.get('mode')!r}")
+    if "seed" in cfg and not (_is_int(cfg["seed"]) and cfg["seed"] >= 0):
+        raise ValueError(f"seed must be an integer >= 0, got {cfg['seed']!r}")
+    if "dt" in cfg and not (_finite(cfg["dt"]) and cfg["dt"] > 0):
+        raise ValueError(f"dt must be a finite number > 0 s, got {cfg['dt']!r}")
+    if "dtype" in cfg and cfg["dtype"] not in ("float32", "float64"):
+        raise ValueError(f"dtype must be float32 or float64, got {cfg['dtype']!r}")
+    if cfg.get("threads") is not None and not (_is_int(cfg["threads"]) and cfg["threads"] >= 1):
+        raise ValueError(f"threads must be null or an integer >= 1, got {cfg['threads']!r}")
+    if "trainer" in cfg:
+        t = {k: v for k, v in dict(cfg["trainer"]).items() if k != "_target_"}
+        known = {f.name for f in fields(TrainerConfig)}
+        if set(t) - known:
+            raise ValueError(f"trainer: unknown field(s) {sorted(set(t) - known)}")
+        TrainerConfig(**t)
+    pol = cfg.get("policy") or {}
+    for name in ("hidden", "period_steps"):
+        if name in pol and not (_is_int(pol[name]) and pol[name] >= 1):
+            raise ValueError(f"policy.{name} must be an integer >= 1, got {pol[name]!r}")
+    if "init_scale" in pol and not (_finite(pol["init_scale"]) and pol["init_scale"] >= 0):
+        raise ValueError(f"policy.init_scale must be a finite number >= 0, got {pol['init_scale']!r}")
+    opt = cfg.get("optimizer") or {}
+    for k, v in opt.items():
+        for i, x in enumerate(v if isinstance(v, (list, tuple)) else [v]):
+            if isinstance(x, float) and not math.isfinite(x):
+                where = f"optimizer.{k}" + (f"[{i}]" if isinstance(v, (list, tuple)) else "")
+                raise ValueError(f"{where} must be finite, got {x}")
+    if "lr" in opt and not (_finite(opt["lr"]) and opt["lr"] > 0):
+        raise ValueError(f"optimizer.lr must be a finite number > 0, got {opt['lr']!r}")
+    gb = cfg.get("gain_bounds")
+    if gb is not None:
+        if not isinstance(gb, dict) or set(gb) != {"lo", "hi"}:
+            raise ValueError("gain_bounds must be null or {lo: [18 values], hi: [18 values]}")
+        GainBounds(tuple(gb["lo"]), tuple(gb["hi"]))
+    if "eso" in cfg:
+        e = dict(cfg["eso"])
+        for k, v in e.items():
+            if not _finite(v):
+                raise ValueError(f"eso.{k} must be a finite number, got {v!r}")
+        ESOShape(**e)
+
+
+def resume_diff(ck: dict, config: dict, facts: dict) -> list:
+    """The settings of a checkpointed run that a resume would change (config and facts)."""
+    diff = config_diff(ck.get("config") or {}, config) if config and ck.get("config") else []
+    keys = {d.split(":")[0] for d in diff}
+    return diff + [d for d in config_diff(ck.get("facts") or {}, facts) if d.split(":")[0] not in keys]
 
 
 def _distributed() -> bool:
@@ -103,21 +190,47 @@ class Trainer:
         self.bounds = tunable.policy.bounds if isinstance(tunable, PolicyTunable) else tunable.bounds
         self.optimizer = optimizer(self.tunable.parameters())
         self.out_dir = cfg.resume or out_dir
-        os.makedirs(self.out_dir, exist_ok=True)
-        if tb is None or self.rank != 0:
-            tb = TBLogger(os.path.join(self.out_dir, "tb"), enabled=False)
-        self.tb = tb
+        # tb/ is not a marker here: build_trainer has opened this run's writer already
+        # (train.py checks tb/ too, before that)
+        protect_run_dir(self.out_dir, cfg.resume, cfg.overwrite, include_tb=False, remove=self.rank == 0)
         self.config = config or {}
         self.gradient_fn = gradient_fn
         self.history, self.step = [], 0
+        if cfg.resume:  # checked before anything is written or sampled
+            ck = load_checkpoint(cfg.resume)
+            diff = resume_diff(ck, self.config, self.facts())
+            if diff:
+                raise ValueError(f"trainer.resume={cfg.resume}: the run was started with other settings, which "
+                                 f"would change its result: {'; '.join(diff)} (only {', '.join(RESUME_MAY_CHANGE)} "
+                                 "may change on resume)")
+        os.makedirs(self.out_dir, exist_ok=True)
+        if self.rank == 0:
+            clean_temp_files(self.out_dir)
+        if tb is None or self.rank != 0:
+            tb = TBLogger(os.path.join(self.out_dir, "tb"), enabled=False)
+        self.tb = tb
         self.val_tasks = tasks.sample(cfg.val_batch, seed=cfg.val_seed, dtype=dtype, device=self.device,
                                       vehicle=loop.dynamics.vehicle)
         if cfg.resume:
-            ck = load_checkpoint(cfg.resume)
-            self.tunable.load_state_dict(ck["tunable"])
-            self.optimizer.load_state_dict(ck["optimizer"])
+            try:
+                self.tunable.load_state_dict(ck["tunable"])
+                self.optimizer.load_state_dict(ck["optimizer"])
+            except (RuntimeError, ValueError, KeyError) as e:
+                raise ValueError(f"trainer.resume: {cfg.resume}/checkpoint.pt does not fit this run: "
+                                 f"{str(e).splitlines()[0]}") from None
             self.step, self.history = int(ck["step"]), list(ck["history"])
             log.info("resumed %s at step %d", cfg.resume, self.step)
+
+    def facts(self) -> dict:
+        """What the result depends on besides the config file: checked again on resume."""
+        opt = {f"optimizer.{k}": (list(v) if isinstance(v, tuple) else v)
+               for k, v in self.optimizer.param_groups[0].items() if k != "params"}
+        return {"mode": self.mode, "seed": self.seed, "dtype": str(self.dtype).replace("torch.", ""),
+                "trainer.batch": self.cfg.batch, "trainer.val_batch": self.cfg.val_batch,
+                "trainer.val_seed": self.cfg.val_seed, "trainer.grad_clip": self.cfg.grad_clip,
+                "trainer.gauss_newton": self.cfg.gauss_newton, "trainer.gn_rel_eps": self.cfg.gn_rel_eps,
+                "optimizer.type": type(self.optimizer).__name__, "tunable.type": type(self.tunable).__name__,
+                **opt}
 
     # -- one step -------------------------------------------------------------------------
     def train_tasks(self, step: int) -> TaskBatch:
@@ -221,7 +334,7 @@ class Trainer:
         end = cfg.steps if cfg.stop_after is None else min(cfg.steps, self.step + cfg.stop_after)
         bar = tqdm(range(self.step, end), initial=self.step, total=cfg.steps, desc=self.mode,
                    disable=not (cfg.progress and lead))
-        v = v0
+        v, failed = v0, None
         for step in bar:
             m = self.train_step(step)
             self.step = step + 1
@@ -231,22 +344,48 @@ class Trainer:
                 self._log_val(self.step, v)
                 log.info("step %d: train RMSE %.4f m, validation RMSE %.4f m (%d crashed), grad %.2f s",
                          self.step, m["rmse"], v["rmse"], v["crashed"], m["grad_time"])
+            bad = [n for n, p in self.tunable.named_parameters() if not bool(torch.isfinite(p).all())]
+            if bad:  # never checkpoint or export them; the last checkpoint stays the last good state
+                failed = (f"parameters became non-finite at step {self.step} ({', '.join(bad)}; is optimizer.lr "
+                          "too large?); stopped, nothing exported, the last checkpoint is left as it was")
+                log.error("%s", failed)
+                break
             if lead and (self.step % cfg.checkpoint_every == 0 or self.step == end):
-                save_checkpoint(self.out_dir, self.step, self.tunable, self.optimizer, self.history, self.config)
+                save_checkpoint(self.out_dir, self.step, self.tunable, self.optimizer, self.history, self.config,
+                                self.facts())
         bar.close()
         result = {"mode": self.mode, "rmse_init": rmse_init, "rmse_val": v["rmse"], "steps": self.step,
-                  "finished": self.step >= cfg.steps, "out_dir": self.out_dir}
-        if result["finished"] and lead:
-            result["artefact"] = self.export()
+                  "finished": failed is None and self.step >= cfg.steps, "out_dir": self.out_dir}
+        if failed is not None:
+            result["refused"] = failed
+        elif result["finished"] and lead:
+            why = self.export_refusal(v)
+            if why:
+                result["refused"] = why
+                log.error("no artefact exported: %s", why)
+            else:
+                result["artefact"] = self.export()
         self.tb.close()
         return result
+
+    def export_refusal(self, v: dict) -> Optional[str]:
+        """Why the run's result must not be exported (None: it may)."""
+        bad = [n for n, p in self.tunable.named_parameters() if not bool(torch.isfinite(p).all())]
+        if bad:
+            return f"parameters are not finite ({', '.join(bad)})"
+        if v["crashed"] >= self.val_tasks.batch:
+            return f"every validation task crashed ({v['crashed']} of {self.val_tasks.batch})"
+        if not math.isfinite(v["rmse"]):
+            return f"the validation RMSE is not finite ({v['rmse']})"
+        return None
 
     def export(self) -> str:
         """Write ``artefact.pt`` (gains or policy, vehicle, loop settings, config) to the run folder."""
         path = os.path.join(self.out_dir, "artefact.pt")
         t = self.tunable
         common = dict(mode=self.mode, vehicle=self.loop.dynamics.vehicle, dt=self.loop.dt,
-                      eso=self.loop.observer.shape, config=self.config)
+                      eso=self.loop.observer.shape, config=self.config, bounds=self.bounds,
+                      loop=loop_settings(self.loop, self.tunable))
         if isinstance(t, PolicyTunable):
             art = Artefact(policy=t.policy, period_steps=t.period_steps, feature_scales=t.scales, **common)
         else:

@@ -1,0 +1,34 @@
+"""Issue 14, finding 12: a CI guard. The core of the bridge tests (parameters, link, the
+offboard safety exits, the trust tests that need no model) runs in a child pytest while two
+busy processes load both cores of a CI-sized machine; it must pass there as it does on a
+quiet one. The busy processes end by themselves after 10 minutes at most and are stopped by
+PID in a ``finally``."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BUSY = "import time\nt = time.monotonic()\nwhile time.monotonic() - t < 600.0:\n    pass\n"
+CORE = ["tests/test_px4_params.py", "tests/test_px4_link.py",
+        "tests/test_px4_offboard.py::test_entry_order_then_land",
+        "tests/test_px4_offboard.py::test_peer_failsafe_when_setpoints_stop",
+        "tests/test_trust_bridge.py::test_originals_are_on_disk_before_the_first_param_set_and_the_file_goes_when_restored",
+        "tests/test_trust_bridge.py::test_values_px4_already_holds_are_not_sent",
+        "tests/test_trust_bridge.py::test_two_autopilots_with_sysid_1_only_the_first_is_flown"]
+
+
+def test_bridge_core_passes_while_both_cores_are_busy():
+    busy = [subprocess.Popen([sys.executable, "-c", BUSY], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            for _ in range(2)]
+    try:
+        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *CORE], cwd=ROOT,
+                           capture_output=True, text=True, timeout=300)
+        assert all(p.poll() is None for p in busy)  # the load was on for the whole run
+    finally:
+        for p in busy:
+            p.kill()
+            p.wait(10)
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
+    assert " passed" in r.stdout and "failed" not in r.stdout
