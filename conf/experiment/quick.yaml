@@ -5,12 +5,12 @@ defaults:
   - override /task: quick
 mode: metatune
 trainer:
-  steps: 40
-  batch: 16
-  val_every: 10
-  val_batch: 16
-  checkpoint_every: 10
-  figures_every: 40
+  steps: 300
+  batch: 32
+  val_every: 50
+  val_batch: 32
+  checkpoint_every: 50
+  figures_every: 300
   path: compiled
 optimizer:
-  lr: 3.0e-3
+  lr: 1.0e-3

@@ -4,12 +4,12 @@ defaults:
   - override /task: quick
 mode: adj_fixed
 trainer:
-  steps: 40
-  batch: 16
-  val_every: 10
-  val_batch: 16
-  checkpoint_every: 10
-  figures_every: 40
+  steps: 80
+  batch: 32
+  val_every: 20
+  val_batch: 32
+  checkpoint_every: 20
+  figures_every: 80
   path: compiled
 optimizer:
   lr: 3.0e-2

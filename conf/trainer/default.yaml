@@ -15,3 +15,4 @@ figures_every: 50
 gauss_newton: false
 gn_rel_eps: 1.0e-3
 progress: true
+objective: rmse        # rmse: mean over tasks of sqrt(L_b) (per-task RMS, what evaluation reports) | mse: mean of L_b

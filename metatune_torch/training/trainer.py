@@ -61,7 +61,11 @@ class TrainerConfig:
     between checkpoints; stop_after: end this process after that many steps (a controlled
     "kill", for tests and time-boxed jobs); resume: a run folder to continue; path: step
     engine (eager | compiled); figures_every: steps between TensorBoard figures;
-    gauss_newton / gn_rel_eps: Gauss–Newton attenuation of the gain gradient."""
+    gauss_newton / gn_rel_eps: Gauss–Newton attenuation of the gain gradient; objective:
+    what a step minimises over its healthy tasks, ``rmse`` = mean of √L_b (each task's
+    RMS error, what the evaluation reports; the default) or ``mse`` = mean of L_b (a task
+    with metre-scale errors, e.g. a figure-8 past the rotors' limits, then outweighs a
+    hundred tasks flown to centimetres)."""
 
     steps: int = 200
     batch: int = 16
@@ -78,6 +82,7 @@ class TrainerConfig:
     gauss_newton: bool = False
     gn_rel_eps: float = 1e-3
     progress: bool = True
+    objective: str = "rmse"
 
     def __post_init__(self):
         for name in ("steps", "batch", "val_every", "val_batch", "checkpoint_every", "figures_every"):
@@ -92,6 +97,8 @@ class TrainerConfig:
             raise ValueError(f"trainer.grad_clip must be finite, got {self.grad_clip!r}")
         if self.path not in PATHS:
             raise ValueError(f"trainer.path must be one of {list(PATHS)}, got {self.path!r}")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"trainer.objective must be one of {list(OBJECTIVES)}, got {self.objective!r}")
         for name in ("overwrite", "gauss_newton", "progress"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"trainer.{name} must be true or false, got {getattr(self, name)!r}")
@@ -99,6 +106,19 @@ class TrainerConfig:
             raise ValueError(f"trainer.gn_rel_eps must be a finite number > 0, got {self.gn_rel_eps!r}")
         if self.resume is not None and not (isinstance(self.resume, str) and self.resume.strip()):
             raise ValueError(f"trainer.resume must be null or a run folder, got {self.resume!r}")
+
+
+OBJECTIVES = ("rmse", "mse")
+
+
+def task_weights(objective: str, loss: torch.Tensor, ok: torch.Tensor, n_ok: float) -> torch.Tensor:
+    """``∂(objective)/∂L_b`` (B,) for per-task losses ``loss``: the step's objective is the mean
+    over the ``n_ok`` healthy tasks (all ranks) of ``L_b`` (``mse``) or ``√L_b`` (``rmse``);
+    crashed tasks weigh 0. Every gradient path scales its per-task gradients by these."""
+    w = ok.to(loss.dtype) / max(n_ok, 1.0)
+    if objective == "rmse":
+        w = w / (2 * torch.where(ok, loss, torch.ones_like(loss)).clamp_min(1e-12).sqrt())
+    return w.detach()
 
 
 def _is_int(v) -> bool:
@@ -263,8 +283,8 @@ class Trainer:
         ok = ~ro.crashed
         n_ok = float(self.all_sum(ok.sum().to(loss.dtype)))  # healthy tasks on all ranks
         if n_ok:
-            obj = torch.where(ok, loss, torch.zeros_like(loss)).sum() / n_ok
-            obj.backward()
+            w = task_weights(self.cfg.objective, loss.detach(), ok, n_ok)
+            (w * torch.where(ok, loss, torch.zeros_like(loss))).sum().backward()
         return loss.detach(), ro.position_rmse(tasks.ref), ro.crashed, ro
 
     def train_step(self, step: int) -> dict:
