@@ -32,6 +32,11 @@ backend:
   v_max: 2.0                      # m/s, take-off / lead-in / brake chunks around the tasks
   a_max: 3.0                      # m/s^2
   settle_s: 1.0                   # s of hover after take-off and before landing
+  land_timeout: 30.0              # s to wait for touchdown and disarm (only while the link answers)
+  link_wait_s: 10.0               # s to wait for a lost link to answer again (to restore the parameters
+                                  # and land); then the grid stops and writes the report of the flights flown
+  originals_file: null            # where the MC_* originals are kept (null: <run dir>/px4_params_original.json);
+                                  # after a kill -9: python -m px4_bridge.restore <that file>
   crash:
     _target_: metatune_torch.closed_loop.CrashCriteria
     max_tilt_deg: 90.0

@@ -249,6 +249,7 @@ class Trainer:
                 "trainer.batch": self.cfg.batch, "trainer.val_batch": self.cfg.val_batch,
                 "trainer.val_seed": self.cfg.val_seed, "trainer.grad_clip": self.cfg.grad_clip,
                 "trainer.gauss_newton": self.cfg.gauss_newton, "trainer.gn_rel_eps": self.cfg.gn_rel_eps,
+                "trainer.objective": getattr(self.cfg, "objective", None),
                 "optimizer.type": type(self.optimizer).__name__, "tunable.type": type(self.tunable).__name__,
                 **opt}
 
