@@ -2,8 +2,10 @@
 
 The default is PX4's SIH quad-X (DESIGN.md §4) so that what is tuned here can be flown
 on PX4 SITL with the SIH simulator; ``X500`` is Holybro's x500 as PX4 models it.
-Only ``mass`` and ``inertia`` enter the differentiable training model; the rotor and
-aerodynamic numbers are used by the higher-fidelity evaluation plant and the PX4 bridge.
+Every number enters the differentiable training model too (it is the loop that flies):
+the nominal plant of each task (``dynamics.plant_parameters``, randomised around these by
+``tasks.DomainRandomisation``), the observer's nominal drag and lag, the controller's drag
+feed-forward and limits; the evaluation plant and the PX4 bridge use the same numbers.
 """
 from __future__ import annotations
 
@@ -20,9 +22,9 @@ class VehicleParams:
     arm               m, rotor distance from the centre along roll/pitch (quad-X)
     max_rotor_thrust  N per rotor
     max_rotor_torque  N·m per rotor (yaw reaction torque at full thrust)
-    drag              N/(m/s), linear translational drag (evaluation plant only)
-    angular_damping   N·m/(rad/s) (evaluation plant only)
-    motor_tau         s, first-order motor time constant (evaluation plant only)
+    drag              N/(m/s), linear translational drag
+    angular_damping   N·m/(rad/s)
+    motor_tau         s, first-order motor time constant
     gravity           m/s²
     """
 

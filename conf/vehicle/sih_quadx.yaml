@@ -6,7 +6,7 @@ inertia: [0.025, 0.025, 0.030]  # kg m^2
 arm: 0.2                        # m
 max_rotor_thrust: 5.0           # N per rotor
 max_rotor_torque: 0.1           # N m per rotor
-drag: 1.0                       # N/(m/s), evaluation plant only
-angular_damping: 0.025          # N m/(rad/s), evaluation plant only
-motor_tau: 0.05                 # s, evaluation plant only
+drag: 1.0                       # N/(m/s), linear drag (plant, ESO model, feed-forward)
+angular_damping: 0.025          # N m/(rad/s)
+motor_tau: 0.05                 # s, first-order motor lag
 gravity: 9.81                   # m/s^2
