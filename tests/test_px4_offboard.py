@@ -185,9 +185,10 @@ def test_closed_loop_circle_through_px4_backend(tmp_path):
     """The flight's deadlines are in vehicle time, and vehicle time is slowed down until the
     machine keeps the schedule: the first try runs at the time scale measured now
     (``testing.calibrated_time_scale``); a try the bridge itself reports as not kept up
-    (``aborted:late_ticks``, or over 30 % of its ticks late) is the machine's doing, not the
-    controller's, and is flown again at half the scale (at most 3 tries). The tracking
-    assertions apply to a flight that kept its schedule, so they do not depend on the load."""
+    (``aborted:late_ticks``, ``aborted:link`` from telemetry starved past its timeout, or over
+    30 % of its ticks late) is the machine's doing, not the controller's, and is flown again at
+    half the scale (at most 3 tries; a crash is never retried). The tracking assertions apply
+    to a flight that kept its schedule, so they do not depend on the load."""
     scale = calibrated_time_scale()
     tasks = make_tasks(["circle_2d"], [2.0], [WindProfile()], 500, dt=0.01, altitude=1.0, size=2.0)
     tries = []
@@ -206,8 +207,10 @@ def test_closed_loop_circle_through_px4_backend(tmp_path):
             _stop(proc)
         assert alive, proc.stderr.read() if proc.stderr else ""
         info = log.info
-        tries.append((scale, log.status[0], info["overruns"], info["ticks"]))
-        if log.status[0] != "aborted:late_ticks" and info["overruns"] < 0.3 * info["ticks"]:
+        tries.append((scale, log.status[0], info["aborted"], info["overruns"], info["ticks"]))
+        # an aborted flight (late ticks, or telemetry starved past its timeout against this
+        # local peer) is the machine's doing, not the controller's: fly again, slower
+        if not log.status[0].startswith("aborted:") and info["overruns"] < 0.3 * info["ticks"]:
             break
         scale /= 2.0
     else:

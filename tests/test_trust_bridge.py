@@ -4,8 +4,8 @@ every way out (a frozen peer, a killed bridge + ``python -m px4_bridge.restore``
 locks onto one autopilot; values PX4 holds are not re-sent; a parameter failure or a link
 loss ends in a report, not a traceback; late ticks are ``aborted:late_ticks``, not a crash.
 
-Tests marked ``flies`` fly the model (``OnlineController``, ``leadin``): they fail while the
-model is being rebuilt and pass when it lands. The others do not touch it."""
+The last three tests (frozen peer, link loss mid-grid, late ticks) fly the model
+(``OnlineController``, ``leadin``); the others do not touch it."""
 from __future__ import annotations
 
 import csv
@@ -38,7 +38,6 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAST = {"COM_DISARM_LAND": 0.3, "MPC_LAND_SPEED": 1.5}
 RATES_VALUES, _ = mc_gains(np.asarray(DEFAULT_GAINS[6:9]), np.asarray(DEFAULT_GAINS[9:12]), SIH_QUADX, "rates")
 CHANGED = [k for k, v in RATES_VALUES.items() if abs(v - px4.PARAMS[k].default) > 1e-9]
-flies = pytest.mark.flies
 
 
 def _artefact(dt=0.01):
@@ -288,7 +287,6 @@ def peer_proc():
             proc.wait(5)
 
 
-@flies
 def test_a_frozen_peer_gets_its_parameters_back_and_it_is_logged(peer_proc, tmp_path, monkeypatch, caplog):
     """Finding 7: the peer is SIGSTOPped mid-task for longer than heartbeat_timeout. The bridge
     aborts (aborted:link), waits for the vehicle to answer again, restores every parameter
@@ -326,7 +324,6 @@ def test_a_frozen_peer_gets_its_parameters_back_and_it_is_logged(peer_proc, tmp_
         backend.close()
 
 
-@flies
 def test_link_loss_mid_grid_writes_the_report_of_what_was_flown(tmp_path, monkeypatch):
     """Finding 10: the peer dies during the second task of the baseline's flight. The bridge
     stops waiting once nothing answers (link_wait_s, never land_timeout), the grid halts, and
@@ -373,16 +370,33 @@ def test_link_loss_mid_grid_writes_the_report_of_what_was_flown(tmp_path, monkey
     peer.stop()
 
 
-@flies
-def test_late_ticks_are_an_abort_not_a_crash(pair, monkeypatch):
-    """Finding 11: a companion that cannot keep up (here: every tick takes 1.5 control periods)."""
+@pytest.fixture
+def grounded_pair():
+    """A peer whose auto-disarms are off (the vehicle may sit armed on the ground) and a link."""
+    port = free_udp_port()
+    peer = Px4Peer(port, 0, boot_delay=0.2, rate_hz=125.0,
+                   params={"COM_DISARM_LAND": -1.0, "COM_DISARM_PRFLT": -1.0}).start()
+    link = None
+    try:
+        link = _link(port)
+        yield peer, link
+    finally:
+        if link is not None:
+            link.close()
+        peer.stop()
+
+
+def test_late_ticks_are_an_abort_not_a_crash(grounded_pair, monkeypatch):
+    """Finding 11: a companion that cannot keep up (here: every tick takes 1.5 control periods).
+    The vehicle stays on the ground (reference 5 cm below it) and PX4's auto-disarms are off,
+    so nothing but the late ticks ends the run."""
     from px4_bridge import leadin
     from px4_bridge.convert import yaw_from_R
     from px4_bridge.offboard import OffboardLoop
     from metatune_torch.online import OnlineController
 
-    peer, link = pair
-    cfg = OffboardConfig(prestream_s=0.2)
+    peer, link = grounded_pair
+    cfg = OffboardConfig(prestream_s=0.2, telemetry_timeout=1.0)  # a starved peer thread is not the point here
     params = ParamClient(link, rate_hz=100.0)
     session = OffboardSession(link, cfg, SIH_QUADX, params)
     loop = OffboardLoop(link, _artefact(), cfg, params)
