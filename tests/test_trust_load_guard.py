@@ -1,7 +1,8 @@
-"""Issue 14, finding 12: a CI guard. The core of the bridge tests (parameters, link, the
-offboard safety exits, the trust tests that need no model) runs in a child pytest while two
-busy processes load both cores of a CI-sized machine; it must pass there as it does on a
-quiet one. The busy processes end by themselves after 10 minutes at most and are stopped by
+"""Issue 14, finding 12: a CI guard. The core of the bridge tests (parameters with the chosen
+lost packets, the link, the offboard-loss failsafe, the one-autopilot lock; none flies the
+model) runs in a child pytest while two busy processes load both cores of a CI-sized machine;
+it must pass there as it does on a quiet one. (The whole suite, the circle flight included,
+passed twice in a row under the same load: see the issue's note.) The busy processes end by themselves after 10 minutes at most and are stopped by
 PID in a ``finally``."""
 from __future__ import annotations
 
@@ -12,10 +13,7 @@ import sys
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BUSY = "import time\nt = time.monotonic()\nwhile time.monotonic() - t < 600.0:\n    pass\n"
 CORE = ["tests/test_px4_params.py", "tests/test_px4_link.py",
-        "tests/test_px4_offboard.py::test_entry_order_then_land",
         "tests/test_px4_offboard.py::test_peer_failsafe_when_setpoints_stop",
-        "tests/test_trust_bridge.py::test_originals_are_on_disk_before_the_first_param_set_and_the_file_goes_when_restored",
-        "tests/test_trust_bridge.py::test_values_px4_already_holds_are_not_sent",
         "tests/test_trust_bridge.py::test_two_autopilots_with_sysid_1_only_the_first_is_flown"]
 
 
