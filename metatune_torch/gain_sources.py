@@ -72,6 +72,12 @@ class PolicyGains:
         return tuple(p for p in self.policy.parameters() if p.requires_grad)
 
 
+def rate_limit_steps(span: torch.Tensor, rate_limit: float) -> Optional[torch.Tensor]:
+    """Per-gain rate limit (18,) in gain units per update from ``rate_limit``, a fraction of
+    each gain's bound span ``span`` (18,); None for ``rate_limit == 0`` (no limit)."""
+    return None if not rate_limit else float(rate_limit) * span
+
+
 def rate_limited(prev: torch.Tensor, target: torch.Tensor, max_step: torch.Tensor) -> torch.Tensor:
     """``prev + ρ tanh((target − prev) / ρ)``: moves toward ``target`` by at most ``ρ`` per
     call, never past it (so gains inside their bounds stay inside), smoothly (its

@@ -22,7 +22,7 @@ import torch
 from . import layout as L
 from .artefact import Artefact
 from .closed_loop import flight_modules
-from .gain_sources import PolicyGains, schedule_index
+from .gain_sources import PolicyGains, rate_limit_steps, schedule_index
 
 
 class OnlineController:
@@ -36,8 +36,8 @@ class OnlineController:
                                                                     getattr(artefact, "loop", {}))
         if artefact.policy is not None:
             self.policy = artefact.policy.to(dtype=dtype, device=device)
-            step = None if not rate_limit else rate_limit * self.policy.span.to(dtype)
-            self.source = PolicyGains(self.policy, artefact.features, artefact.period_steps, max_step=step)
+            self.source = PolicyGains(self.policy, artefact.features, artefact.period_steps,
+                                      max_step=rate_limit_steps(self.policy.span.to(dtype), rate_limit))
         else:
             self.policy = None
             self.schedule = artefact.gains.to(dtype=dtype, device=device)

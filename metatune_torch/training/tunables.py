@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ..gain_sources import PolicyGains
+from ..gain_sources import PolicyGains, rate_limit_steps
 from ..gains import DEFAULT_GAINS, GainBounds
 from ..policy import FeatureScales, GainPolicy, metatune_features
 
@@ -70,9 +70,5 @@ class PolicyTunable(nn.Module):
         return metatune_features(t, y, xh, r, task_k, self.scales)
 
     def source(self, batch: int, n_steps: int):
-        return PolicyGains(self.policy, self.features, self.period_steps, max_step=max_step(self.policy, self.rate_limit))
-
-
-def max_step(policy: GainPolicy, rate_limit: float):
-    """Per-gain rate limit (18,) in gain units per update, or None for ``rate_limit == 0``."""
-    return None if rate_limit == 0 else rate_limit * policy.span
+        return PolicyGains(self.policy, self.features, self.period_steps,
+                           max_step=rate_limit_steps(self.policy.span, self.rate_limit))
