@@ -33,6 +33,7 @@ from px4_bridge.offboard import (CannotKeepUp, Diverged, Interrupted, LeftOffboa
 from px4_bridge.params import OriginalsStore, ParamClient, mc_gains, read_originals
 from px4_bridge.peer import Px4Peer
 from px4_bridge.testing import free_udp_port
+from test_px4_offboard import _stop
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAST = {"COM_DISARM_LAND": 0.3, "MPC_LAND_SPEED": 1.5}
@@ -48,10 +49,10 @@ def _link(port, timeout=5.0):
     return MavLink(f"udpin:127.0.0.1:{port}").connect(timeout)
 
 
-@pytest.fixture
-def pair():
+def _peer_and_link(params):
+    """A started in-process peer with ``params`` and a link to it; both closed afterwards."""
     port = free_udp_port()
-    peer = Px4Peer(port, 0, boot_delay=0.2, rate_hz=125.0, params=FAST).start()
+    peer = Px4Peer(port, 0, boot_delay=0.2, rate_hz=125.0, params=params).start()
     link = None
     try:
         link = _link(port)
@@ -60,6 +61,11 @@ def pair():
         if link is not None:
             link.close()
         peer.stop()
+
+
+@pytest.fixture
+def pair():
+    yield from _peer_and_link(FAST)
 
 
 def _defaults(params: dict, names) -> bool:
@@ -279,12 +285,7 @@ def peer_proc():
             os.kill(proc.pid, signal.SIGCONT)
         except ProcessLookupError:
             pass
-        proc.terminate()
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+        _stop(proc)
 
 
 def test_a_frozen_peer_gets_its_parameters_back_and_it_is_logged(peer_proc, tmp_path, monkeypatch, caplog):
@@ -373,17 +374,7 @@ def test_link_loss_mid_grid_writes_the_report_of_what_was_flown(tmp_path, monkey
 @pytest.fixture
 def grounded_pair():
     """A peer whose auto-disarms are off (the vehicle may sit armed on the ground) and a link."""
-    port = free_udp_port()
-    peer = Px4Peer(port, 0, boot_delay=0.2, rate_hz=125.0,
-                   params={"COM_DISARM_LAND": -1.0, "COM_DISARM_PRFLT": -1.0}).start()
-    link = None
-    try:
-        link = _link(port)
-        yield peer, link
-    finally:
-        if link is not None:
-            link.close()
-        peer.stop()
+    yield from _peer_and_link({"COM_DISARM_LAND": -1.0, "COM_DISARM_PRFLT": -1.0})
 
 
 def test_late_ticks_are_an_abort_not_a_crash(grounded_pair, monkeypatch):
