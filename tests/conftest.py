@@ -1,6 +1,9 @@
 """Shared fixtures: small batches of closed-loop inputs built from the real modules."""
 from __future__ import annotations
 
+import importlib.util
+import os
+
 import pytest
 import torch
 
@@ -30,6 +33,18 @@ def make_inputs(B=2, N=20, kind="circle_3d", speed=3.0, dist_scale=0.5, noise_sc
     dist[..., 3:] *= 0.05
     noise = (noise_scale * torch.randn(B, N + 1, 9, generator=g, dtype=torch.float64)).to(dtype)
     return x0, xh0, ref, dist, noise
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def load_script(name: str):
+    """The repo's top-level entry script ``name`` (``train.py``, ``evaluate.py``) as a module,
+    so tests can call its functions without the Hydra app wrapper."""
+    spec = importlib.util.spec_from_file_location(f"{name[:-3]}_script", os.path.join(ROOT, name))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 @pytest.fixture

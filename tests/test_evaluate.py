@@ -1,7 +1,6 @@
 """The evaluation grid's bookkeeping, its report, and a tiny end-to-end evaluate.py run."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import os
@@ -10,6 +9,8 @@ import re
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+
+from conftest import load_script
 
 from metatune_torch.artefact import Artefact
 from metatune_torch.evaluation.backend import FlightLog
@@ -124,13 +125,6 @@ def test_report_files(tmp_path):
     assert FINAL.match(summary["final_line"])
 
 
-def _evaluate_module():
-    spec = importlib.util.spec_from_file_location("evaluate_script", os.path.join(ROOT, "evaluate.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def _compose(overrides):
     with initialize_config_dir(config_dir=os.path.join(ROOT, "conf"), version_base="1.3"):
         return compose(config_name="evaluate", overrides=overrides)
@@ -144,7 +138,7 @@ def test_evaluate_end_to_end(tmp_path, capsys):
     _art(g, mode="adj_fixed_lag").save(str(pol))
     cfg = _compose([f"baseline={base}", f"policy_artefact={pol}", "grid.kinds=[circle_2d,figure8]", "grid.speeds=[4]",
                     "grid.wind_levels=[1]", "grid.seeds=1", "grid.duration=1.0", "progress=false"])
-    ev = _evaluate_module()
+    ev = load_script('evaluate.py')
     out = tmp_path / "run"
     summary = ev.run(cfg, str(out))
     for f in ("table2.md", "table2.csv", "flights.csv", "summary.json", "error_circle_2d.png", "error_figure8.png",
@@ -159,7 +153,7 @@ def test_evaluate_end_to_end(tmp_path, capsys):
 
 
 def test_evaluate_bad_values_name_the_field(tmp_path):
-    ev = _evaluate_module()
+    ev = load_script('evaluate.py')
     assert ev.alias_argv(["policy=a.pt", "baseline=b.pt", "grid.seeds=2"]) == [
         "policy_artefact=a.pt", "baseline=b.pt", "grid.seeds=2"]
     with pytest.raises(ValueError, match="baseline: no such artefact file"):

@@ -12,6 +12,7 @@ import sys
 import pytest
 import torch
 
+from conftest import load_script
 from metatune_torch.artefact import FORMAT, Artefact, check_plain, load_artefact
 from metatune_torch.gains import DEFAULT_GAINS, GainBounds
 from metatune_torch.policy import GainPolicy
@@ -173,14 +174,6 @@ def test_saving_refuses_what_it_could_not_load(tmp_path):
     check_plain({"a": [1, 2.5, "x", None, True, {"b": False}]}, "loop")  # plain: passes
 
 
-def _evaluate_module():
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("evaluate_script", os.path.join(ROOT, "evaluate.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_evaluate_refuses_bad_values_with_one_line(tmp_path):
     from hydra import compose, initialize_config_dir
 
@@ -190,7 +183,7 @@ def test_evaluate_refuses_bad_values_with_one_line(tmp_path):
     errors = [line for line in r.stderr.splitlines() if "ERROR" in line]
     assert r.returncode == 2 and "Traceback" not in r.stderr and len(errors) == 1, r.stderr[-1500:]
     assert all(n in errors[0] for n in ("baseline: ", "nan_gains.pt", "gains[kv_x] must be finite"))
-    ev = _evaluate_module()
+    ev = load_script('evaluate.py')
     cases = [(["grid.speeds=[]"], "grid.speeds must not be empty"), (["grid.seeds=0"], "grid.seeds"),
              (["dt=nan"], "dt must be a finite number > 0"), (["threads=0"], "threads must be an integer >= 1"),
              ([f"policy_artefact={tmp_path / 'missing.pt'}"], "policy: no such artefact file"),

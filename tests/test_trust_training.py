@@ -18,6 +18,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+from conftest import load_script
 from metatune_torch.gains import GainBounds
 from metatune_torch.training.checkpoint import (FORMAT, NAME, RESUME_MAY_CHANGE, clean_temp_files, config_diff,
                                                 load_checkpoint, protect_run_dir, save_checkpoint)
@@ -135,14 +136,6 @@ def test_resume_with_settings_that_change_the_result_is_refused_listing_them(tmp
     assert load_checkpoint(str(run))["step"] == 2  # the run is untouched
 
 
-def _train_module():
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("train_script", os.path.join(ROOT, "train.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_temp_files_of_an_interrupted_write_are_removed_on_the_next_start(tmp_path):
     run = tmp_path / "run"
     run.mkdir()
@@ -152,7 +145,7 @@ def test_temp_files_of_an_interrupted_write_are_removed_on_the_next_start(tmp_pa
     assert len(clean_temp_files(str(run))) == 6
     assert sorted(p.name for p in run.iterdir()) == ["keep.pt"]
     (run / ".tmp-late.pt").write_bytes(b"partial")
-    _train_module().preflight(compose_cfg(), str(run))  # what train.py runs first
+    load_script('train.py').preflight(compose_cfg(), str(run))  # what train.py runs first
     assert not (run / ".tmp-late.pt").exists() and (run / "keep.pt").exists()
 
 
@@ -176,7 +169,7 @@ def test_bad_values_through_train_py_are_one_line_and_nothing_is_written(tmp_pat
     assert r.returncode == 2 and len(errs) == 1 and "Traceback" not in out, out[-1500:]
     assert "optimizer.lr must be finite" in errs[0]
     assert not (run / "tb").exists() and not (run / "checkpoint.pt").exists()  # before the writer and the loop
-    preflight = _train_module().preflight
+    preflight = load_script('train.py').preflight
     for override in ("policy.hidden=0", "trainer.path=fast", "policy.period_steps=0"):
         with pytest.raises(ValueError, match=override.split("=")[0].replace(".", r"\.")):
             preflight(compose_cfg(override), str(tmp_path / "x"))
