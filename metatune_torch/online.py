@@ -23,6 +23,7 @@ from . import layout as L
 from .artefact import Artefact
 from .closed_loop import flight_modules
 from .gain_sources import PolicyGains, rate_limit_steps, schedule_index
+from .reference import initial_estimate
 
 
 class OnlineController:
@@ -56,10 +57,8 @@ class OnlineController:
         disturbance, and the wrench that holds acceleration ``a0`` (B,3) m/s² world (or hover)."""
         z = y.new_zeros(y.shape[0], 3)
         veh = self.art.vehicle
-        ge3 = y.new_tensor((0.0, 0.0, veh.gravity))
-        spec = (ge3 - (z if a0 is None else a0)).norm(dim=-1, keepdim=True)
-        return torch.cat((y[:, L.Y_P], z if v0 is None else v0, z, y[:, L.Y_R], y[:, L.Y_W], z,
-                          veh.mass * spec, z), dim=-1)
+        return initial_estimate(y[:, L.Y_P], z if v0 is None else v0, y[:, L.Y_R], y[:, L.Y_W],
+                                z if a0 is None else a0, veh.mass, veh.gravity)
 
     @torch.no_grad()
     def step(self, y: torch.Tensor, r: torch.Tensor, task_k: Optional[torch.Tensor] = None) -> torch.Tensor:

@@ -46,6 +46,16 @@ def flat_reference(traj: TrajectorySamples, gravity: float = 9.81) -> torch.Tens
     return torch.cat((traj.pos, traj.vel, acc, y0[..., None], W, dW, R.reshape(B, N, 9)), dim=-1)
 
 
+def initial_estimate(p, v, R, W, a, mass: float, gravity: float = 9.81) -> torch.Tensor:
+    """Observer state (B,28) at position ``p``, velocity ``v`` (world NED), attitude ``R``
+    (B,9 row-major) and body rate ``W``: no disturbance estimate, and the wrench that holds
+    the acceleration ``a`` (B,3, world) with the nominal ``mass`` (thrust ``m |g e3 − a|``,
+    zero torque). The training tasks and the flown controller both start the ESO here."""
+    z = torch.zeros_like(p)
+    spec = (p.new_tensor((0.0, 0.0, gravity)) - a).norm(dim=-1, keepdim=True)
+    return torch.cat((p, v, z, R, W, z, mass * spec, z), dim=-1)
+
+
 def initial_states(ref: torch.Tensor, vehicle=None, dt: float = 0.005, params: torch.Tensor = None) -> tuple:
     """Plant and observer states ``(B,95), (B,28)`` on the reference's first sample.
 
@@ -54,8 +64,7 @@ def initial_states(ref: torch.Tensor, vehicle=None, dt: float = 0.005, params: t
     torque; the delay line holds this same state (the vehicle has flown the reference for
     a while). ``params`` (B, ``layout.X_PAR_DIM``) are the per-task plant parameters
     (``dynamics.plant_parameters``); None: the vehicle's own, with one step of latency.
-    The observer starts at the true pose with zero disturbance estimate and the nominal
-    model's hover-on-reference wrench."""
+    The observer starts at the true pose (:func:`initial_estimate`)."""
     from .dynamics import fill_delay_line, plant_parameters
     from .vehicles import SIH_QUADX
     vehicle = SIH_QUADX if vehicle is None else vehicle
@@ -63,11 +72,12 @@ def initial_states(ref: torch.Tensor, vehicle=None, dt: float = 0.005, params: t
     B = r0.shape[0]
     if params is None:
         params = plant_parameters(vehicle, dt, B, delay_steps=1, dtype=ref.dtype, device=ref.device)
-    ge3 = r0.new_tensor((0.0, 0.0, vehicle.gravity))
-    spec = (ge3 - r0[:, L.R_A]).norm(dim=-1, keepdim=True)   # specific thrust, m/s²
-    z = torch.zeros_like(r0[:, :3])
+    params = params.to(ref.dtype)
+    xh0 = initial_estimate(r0[:, L.R_P], r0[:, L.R_V], r0[:, L.R_RREF], r0[:, L.R_W], r0[:, L.R_A],
+                           vehicle.mass, vehicle.gravity)
+    # the true plant's wrench: the same specific thrust times the task's own mass
+    mass = params[:, L.X_MASS.start - L.X_PAR.start][:, None]
+    U = torch.cat((mass / vehicle.mass * xh0[:, L.XH_U][:, :1], xh0[:, L.XH_U][:, 1:]), dim=-1)
     body = torch.cat((r0[:, L.R_P], r0[:, L.R_V], r0[:, L.R_RREF], r0[:, L.R_W]), dim=-1)
-    x0 = torch.cat((body, params[:, :1] * spec, z, r0.new_zeros(B, L.X_BUF.stop - L.X_BUF.start),
-                    params.to(ref.dtype)), dim=-1)
-    xh0 = torch.cat((r0[:, L.R_P], r0[:, L.R_V], z, r0[:, L.R_RREF], r0[:, L.R_W], z, vehicle.mass * spec, z), dim=-1)
+    x0 = torch.cat((body, U, r0.new_zeros(B, L.X_BUF.stop - L.X_BUF.start), params), dim=-1)
     return fill_delay_line(x0), xh0

@@ -108,8 +108,9 @@ class DomainRandomisation:
 
     @classmethod
     def nominal(cls, vehicle: VehicleParams = SIH_QUADX, latency_steps: int = 1) -> "DomainRandomisation":
-        return cls((0.0, 0.0), (0.0, 0.0), (1.0, 1.0), (1.0, 1.0), (vehicle.motor_tau,) * 2, (0.0, 0.0),
-                   (latency_steps,) * 2, (1.0, 1.0))
+        return cls(mass_rel=(0.0, 0.0), inertia_rel=(0.0, 0.0), drag_scale=(1.0, 1.0), damping_scale=(1.0, 1.0),
+                   motor_tau=(vehicle.motor_tau,) * 2, t_max_rel=(0.0, 0.0), latency_steps=(latency_steps,) * 2,
+                   noise_scale=(1.0, 1.0))
 
     def sample(self, batch: int, vehicle: VehicleParams, dt: float, generator) -> tuple:
         """``(plant parameters (B, X_PAR_DIM) float64, noise scale (B,))`` for ``batch`` tasks."""
