@@ -23,5 +23,5 @@ setup(
         "matplotlib>=3.7",
         "tqdm>=4.60",
     ],
-    extras_require={"dev": ["pytest>=7"]},
+    extras_require={"dev": ["pytest>=7"], "bench": ["jax==0.10.2", "jaxlib==0.10.2"]},
 )

@@ -61,3 +61,23 @@ class SavedTensorBytes:
     @property
     def nbytes(self) -> int:
         return sum(self.storages.values())
+
+
+def first_call_overhead(fn):
+    """Wall seconds the first call of ``fn()`` takes beyond a second, steady one: the
+    compile time of a lazily compiling ``fn`` (torch.compile, jax.jit). Wall time, since
+    compilers may work in child processes that this process's CPU time leaves out."""
+    first, _, _ = clock(fn)
+    steady, _, _ = clock(fn)
+    return first - steady
+
+
+def interleaved_cpu(jobs: dict, rounds: int) -> dict:
+    """Median CPU seconds per job over ``rounds`` rounds, each round running every job of
+    ``jobs`` (name -> callable) once in order, so that a slow or fast spell of a shared
+    machine spreads over all jobs instead of favouring one. Warm the jobs up first."""
+    times = {name: [] for name in jobs}
+    for _ in range(rounds):
+        for name, fn in jobs.items():
+            times[name].append(clock(fn)[1])
+    return {name: statistics.median(t) for name, t in times.items()}
