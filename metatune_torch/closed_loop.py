@@ -56,13 +56,15 @@ class ClosedLoop:
     @classmethod
     def default(cls, vehicle: VehicleParams = SIH_QUADX, dt: float = 0.005,
                 weights: LossWeights = LossWeights(), eso: ESOShape = ESOShape(),
-                motor_lag: bool = True, limits: Optional[ControllerLimits] = ControllerLimits()) -> "ClosedLoop":
+                motor_lag: bool = True, limits: Optional[ControllerLimits] = ControllerLimits(),
+                eso_saturation: bool = True) -> "ClosedLoop":
         """The built-in quadrotor loop (all modules with hand-written VJPs): the plant with
         rotor allocation and saturation, motor lag, drag, damping, the delay line and
-        per-task parameters; the ESO with the nominal drag and lag; the controller with the
-        drag feed-forward and ``limits`` (None: the unlimited textbook controller)."""
+        per-task parameters; the ESO with the nominal drag, lag and (``eso_saturation``) rotor
+        saturation; the controller with the drag feed-forward and ``limits`` (None: the
+        unlimited textbook controller)."""
         return cls(QuadrotorDynamics(vehicle, dt, motor_lag), NoisyMeasurement(),
-                   ExtendedStateObserver(vehicle, dt, eso, motor_lag=motor_lag),
+                   ExtendedStateObserver(vehicle, dt, eso, motor_lag=motor_lag, saturation=eso_saturation),
                    GeometricController(vehicle, limits), TrackingLoss(vehicle, weights), dt)
 
 
@@ -168,20 +170,24 @@ def loop_settings(loop: ClosedLoop, tunable=None) -> dict:
     """Plain-data settings of the loop that the flown controller must reproduce (stored as an
     artefact's ``loop`` entry): the controller's limits and drag feed-forward (``limits``, a
     dict of ``ControllerLimits`` fields or None for the unlimited controller), whether the
-    ESO models the motor lag (``motor_lag``), and the policy's rate limit (``rate_limit``,
-    fraction of a gain's span per update; 0 = none). :func:`flight_modules` reads it back."""
+    ESO models the motor lag (``motor_lag``) and the rotors' saturation (``eso_saturation``),
+    and the policy's rate limit (``rate_limit``, fraction of a gain's span per update; 0 =
+    none). :func:`flight_modules` reads it back."""
     limits = getattr(loop.controller, "limits", None)
     return {"limits": None if limits is None else dataclasses.asdict(limits),
             "motor_lag": bool(getattr(loop.observer, "motor_lag", True)),
+            "eso_saturation": bool(getattr(loop.observer, "saturation", False)),
             "rate_limit": float(getattr(tunable, "rate_limit", 0.0))}
 
 
 def flight_modules(vehicle: VehicleParams, dt: float, eso: ESOShape, settings: dict) -> tuple:
     """``(observer, controller, rate_limit)`` as trained, from :func:`loop_settings`' dict.
     Keys it lacks take the defaults of :meth:`ClosedLoop.default` (an artefact from before
-    they existed flies with the current defaults)."""
+    they existed flies with the current defaults), except ``eso_saturation``: an artefact
+    without it was trained with an ESO that predicts with the raw command, and flies so."""
     settings = settings or {}
     lim = settings.get("limits", dataclasses.asdict(ControllerLimits()))
     limits = None if lim is None else ControllerLimits(**lim)
-    obs = ExtendedStateObserver(vehicle, dt, eso, motor_lag=bool(settings.get("motor_lag", True)))
+    obs = ExtendedStateObserver(vehicle, dt, eso, motor_lag=bool(settings.get("motor_lag", True)),
+                                saturation=bool(settings.get("eso_saturation", False)))
     return obs, GeometricController(vehicle, limits), float(settings.get("rate_limit", 0.0))

@@ -9,9 +9,19 @@ linear drag ``c_v = vehicle.drag`` (N/(m/s), force ``−c_v v``, world), angular
 ``c_W = vehicle.angular_damping`` (N·m/(rad/s), torque ``−c_W Ω``, body) and the motor lag
 per control step ``a_n = 1 − exp(−dt/vehicle.motor_tau)`` (``a_n = 1``, no lag, when
 ``motor_lag=False`` or ``motor_tau = 0``). The commanded wrench ``u = (f, τ)`` (N, N·m) is
-passed through that lag first, like the plant's actuated wrench::
+passed through the nominal rotor allocation with saturation (``allocation.mix_quad_x`` with
+the vehicle's ``max_rotor_thrust``, ``saturation=True``) and that lag, like the plant's
+actuated wrench::
 
-    û⁺  = û + a_n (u − û),   (f̂, τ̂) = û⁺          (the wrench acting over the step)
+    u_s = A mix(u, T_max)   (u itself when saturation=False)
+    û⁺  = û + a_n (u_s − û),   (f̂, τ̂) = û⁺          (the wrench acting over the step)
+
+Why the saturation: when the rotors cannot deliver ``u`` (a roll/pitch demand beyond the
+rotors' range makes the mixer give up collective thrust), an ESO that predicts with ``u``
+reads the shortfall as a disturbance and its estimate winds up: the controller then asks
+for even more thrust and torque, the mixer cuts more, and the loop is caught in a cycle of
+saturation (measured on the PX4 peer at 4 m/s: 17.9 N commanded, 10.6–13.4 N delivered, a
+5 N ``d̂_f``; with the saturation in the prediction, ``d̂_f`` stays at its 0.35 N noise floor).
 
 Translational part, world frame NED::
 
@@ -48,6 +58,7 @@ from dataclasses import dataclass
 import torch
 
 from . import layout as L
+from .allocation import allocation_matrix, mix_quad_x, mix_quad_x_vjp
 from .so3 import attitude_error, attitude_error_vjp, exp_so3, exp_so3_vjp
 from .vehicles import VehicleParams
 
@@ -82,10 +93,12 @@ class ExtendedStateObserver:
 
     ``motor_lag``: whether the nominal model lags the commanded wrench with the vehicle's
     ``motor_tau`` (``a_n < 1``) or takes it as acting at once (``a_n = 1``; then ``û⁺ = u``).
+    ``saturation``: whether it predicts with the wrench the nominal rotors can deliver
+    (``A mix(u, T_max)``) rather than the command itself (see the module docstring).
     """
 
     def __init__(self, vehicle: VehicleParams, dt: float, shape: ESOShape = ESOShape(),
-                 motor_lag: bool = True):
+                 motor_lag: bool = True, saturation: bool = False):
         if not dt > 0:
             raise ValueError(f"dt must be > 0 s, got {dt}")
         self.vehicle, self.dt, self.shape, self.motor_lag = vehicle, float(dt), shape, bool(motor_lag)
@@ -94,6 +107,9 @@ class ExtendedStateObserver:
         tau_m = float(vehicle.motor_tau)
         # lag per step (dimensionless): 1 − exp(−dt/τ_m), written with expm1 for small dt/τ_m
         self.a_n = -math.expm1(-self.dt / tau_m) if (self.motor_lag and tau_m > 0) else 1.0
+        self.saturation = bool(saturation)
+        self.arm, self.t_max = float(vehicle.arm), float(vehicle.max_rotor_thrust)
+        self.k_yaw = float(vehicle.max_rotor_torque) / self.t_max
         self._cache = {}
 
     def _consts(self, like):
@@ -117,7 +133,14 @@ class ExtendedStateObserver:
         s, J = self.shape, tuple(self.J)
         return (like.new_tensor(J), like.new_tensor((0.0, 0.0, self.g)),
                 like.new_tensor((s.delta_p,) * 3 + (s.delta_R,) * 3),
-                like.new_tensor((self.m,) * 3 + J))
+                like.new_tensor((self.m,) * 3 + J),
+                allocation_matrix(self.arm, self.k_yaw, dtype=like.dtype, device=like.device))
+
+    def _deliverable(self, u, A):
+        """``u_s``: the wrench the nominal rotors deliver for the command ``u`` (B,4)."""
+        if not self.saturation:
+            return u
+        return mix_quad_x(u, self.arm, self.k_yaw, self.t_max) @ A.T
 
     def _forward(self, xh, u, y, psi, with_output=True):
         """``step``'s map, returning ``xh⁺`` (``None`` unless ``with_output``) and the
@@ -128,12 +151,12 @@ class ExtendedStateObserver:
         give ``fal(e, α_i) = e s_i`` here and its slope in ``vjp`` without a second power.
         """
         dt, m, s, a_n = self.dt, self.m, self.shape, self.a_n
-        J, ge3, delta, _ = self._consts(xh)
+        J, ge3, delta, _, A = self._consts(xh)
         p, v, df = xh[:, L.XH_P], xh[:, L.XH_V], xh[:, L.XH_DF]
         R, W, dtau = L.mat(xh[:, L.XH_R]), xh[:, L.XH_W], xh[:, L.XH_DT]
         uh = xh[:, L.XH_U]
         # nominal motor lag: the wrench over the step (lerp is exact at a_n = 1: û⁺ = u)
-        uh_n = torch.lerp(uh, u, a_n)
+        uh_n = torch.lerp(uh, self._deliverable(u, A), a_n)
         f, tau = uh_n[:, L.U_F], uh_n[:, L.U_TAU]
         R_m = L.mat(y[:, L.Y_R])
         b1, b2, b3, b4, b5, b6 = psi.unbind(-1)
@@ -167,6 +190,17 @@ class ExtendedStateObserver:
     def step(self, xh, u, y, psi):
         return self._forward(xh, u, y, psi)[0]
 
+    def predicted_measurement(self, xh: torch.Tensor) -> torch.Tensor:
+        """The measurement ``y`` (B,15) this observer predicts for its next step from
+        ``x̂`` (B,28): ``p̂ + dt v̂``, ``R̄ = R̂ exp(dt Ω̂^)`` and ``Ω̂`` (the rate does not
+        enter the map). Stepping with it makes both prediction errors zero, so
+        ``step(xh, u, predicted_measurement(xh), psi)`` is the nominal model alone: the
+        observer *coasts* (a flight computer without a fresh measurement; the disturbance
+        estimates stay as they are). Not differentiated (flight use only)."""
+        p, v, W = xh[:, L.XH_P], xh[:, L.XH_V], xh[:, L.XH_W]
+        R_bar = L.mat(xh[:, L.XH_R]) @ exp_so3(self.dt * W)
+        return torch.cat((p + self.dt * v, R_bar.reshape(-1, 9), W), dim=-1)
+
     def vjp(self, xh, u, y, psi, g_out):
         """Transposed Jacobian of :meth:`step`: ``(g_xh, g_u, g_y, g_psi)`` given ``g_out = dL/dx̂⁺``.
 
@@ -178,7 +212,7 @@ class ExtendedStateObserver:
         Analytic: the forward intermediates are recomputed, not taken from a tape.
         """
         dt, m, s, a_n = self.dt, self.m, self.shape, self.a_n
-        J, _, _, scale = self._consts(xh)
+        J, _, _, scale, A = self._consts(xh)
         B = xh.shape[0]
         _, (R, W, f, R_m, dtW, E1, R_bar, e, q, s1, s2, phi, E2) = self._forward(xh, u, y, psi, with_output=False)
         gp, gv, gdf = g_out[:, L.XH_P], g_out[:, L.XH_V], g_out[:, L.XH_DF]
@@ -218,5 +252,7 @@ class ExtendedStateObserver:
                           gdf + (dt / m) * gv, gR.reshape(B, 9), gW, gdt + h,
                           (1 - a_n) * g_uh_n), dim=-1)
         g_u = a_n * g_uh_n
+        if self.saturation:  # u_s = A mix(u): pull back through A, then the mixer's pieces
+            g_u = mix_quad_x_vjp(u, self.arm, self.k_yaw, self.t_max, g_u @ A)[0]
         g_y = torch.cat((-g_ep, g_Rm.reshape(B, 9), torch.zeros_like(gW)), dim=-1)
         return g_xh, g_u, g_y, g_psi

@@ -61,9 +61,17 @@ class OnlineController:
                                 z if a0 is None else a0, veh.mass, veh.gravity)
 
     @torch.no_grad()
-    def step(self, y: torch.Tensor, r: torch.Tensor, task_k: Optional[torch.Tensor] = None) -> torch.Tensor:
+    def step(self, y: Optional[torch.Tensor], r: torch.Tensor, task_k: Optional[torch.Tensor] = None) -> torch.Tensor:
         """One tick: measurement ``y`` (B,15), reference sample ``r`` (B,25), task features
-        ``task_k`` (B,15) -> command ``u = (f N, τ N·m)`` (B,4)."""
+        ``task_k`` (B,15) -> command ``u = (f N, τ N·m)`` (B,4).
+
+        ``y = None``: no usable measurement this tick (telemetry late or lost): the ESO
+        *coasts* on its nominal model (``observer.predicted_measurement``) instead of being
+        corrected towards a stale sample, which it would read as a disturbance."""
+        if y is None:
+            if self.xh is None:
+                raise ValueError("the first tick needs a measurement (y=None only after the observer started)")
+            y = self.observer.predicted_measurement(self.xh)
         if self.xh is None:
             self.xh = self.initial_estimate(y, r[:, L.R_V], r[:, L.R_A])
         elif self.u is not None:

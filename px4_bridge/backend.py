@@ -236,7 +236,7 @@ class PX4Backend:
                 "setpoint_rate_hz": 1.0 / (loop.send_every * dt), "telemetry_requested": rates,
                 "truth_source": "hil_state_quaternion" if truth else "estimate",
                 "truth_frame": link.truth_frame.how, "mc_params": values, "mc_clamped": clamped,
-                "ticks": loop.ticks, "overruns": loop.overruns, "stale_estimates": loop.stale,
+                "ticks": loop.ticks, "overruns": loop.overruns, "stale_estimates": loop.stale, "coasted_ticks": loop.coasted,
                 "tick_compute_ms": _stats(loop.compute_s), "tick_late_ms": _stats(loop.late_s),
                 "aborted": reason, "halt": halt, "params_left_changed": self._store().snapshot(),
                 "originals_file": self._store().path, "foreign_sources": {str(k): v for k, v in link.foreign.items()},
@@ -437,9 +437,9 @@ class PX4Backend:
         info["est_truth_gap_rmse"] = (t(pos_est) - t(pos)).pow(2).sum(-1).mean(-1).sqrt().tolist()
         fmt = lambda xs: "[" + ", ".join(f"{x:.3f}" for x in xs) + "]"  # noqa: E731
         info["status"] = status
-        log.info("px4: %d task(s): %s; position RMSE vs truth %s m, vs PX4's estimate %s m; %d of %d ticks late",
-                 B, ", ".join(f"task {i} {st}" for i, st in enumerate(status)), fmt(info["rmse_truth"]),
-                 fmt(info["rmse_est"]), info["overruns"], info["ticks"])
+        log.info("px4: %d task(s): %s; position RMSE vs truth %s m, vs PX4's estimate %s m; %d of %d ticks late, "
+                 "%d coasted (no fresh estimate)", B, ", ".join(f"task {i} {st}" for i, st in enumerate(status)),
+                 fmt(info["rmse_truth"]), fmt(info["rmse_est"]), info["overruns"], info["ticks"], info["coasted_ticks"])
         return FlightLog(t=torch.arange(N, dtype=torch.float64) * tasks.dt, pos=t(pos), pos_ref=pos_ref, att=t(att),
                          crashed=crashed, crash_step=crash_step, pos_est=t(pos_est), gains=t(gains), info=info,
                          status=status, halt=halt)

@@ -43,6 +43,7 @@ from .convert import R_from_yaw, R_to_quat, yaw_from_R
 from .leadin import Chunk
 from .link import LinkError, MavLink, SetpointStreamer
 from .params import GainStreamer, ParamClient, mc_gains, thrust_to_normalised, torque_scale
+from .telemetry import SampleAge
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +63,8 @@ class OffboardConfig:
     max_rate_sp: float = 10.0         # rad/s, clamp of rate setpoints
     max_late_fraction: float = 0.5    # of the ticks of the last second more than one period late -> hold
     extrapolate_max: float = 0.05     # s, longest extrapolation of a telemetry sample
+    coast_after: float = 0.025        # s, an estimate older than this (telemetry.SampleAge) is not used:
+                                      # the ESO coasts on its model (OnlineController.step(None))
     prestream_s: float = 0.5          # s of setpoints before asking for OFFBOARD
     command_timeout: float = 0.5      # s per COMMAND_LONG try
     command_retries: int = 3
@@ -284,7 +287,8 @@ class OffboardLoop:
         self.cos_tilt = math.cos(math.radians(cfg.max_tilt_deg))
         self.streamer: Optional[GainStreamer] = None
         self.rate_gain = None
-        self.ticks = self.overruns = self.stale = 0
+        self.ticks = self.overruns = self.stale = self.coasted = 0
+        self._age = SampleAge()
         self.compute_s, self.late_s = [], []   # per tick: controller time and start lateness, s
         self._late = collections.deque(maxlen=max(1, int(round(1.0 / self.dt))))
         self._t_next = None
@@ -368,11 +372,19 @@ class OffboardLoop:
             raise _abort(LeftOffboard, f"PX4 is in {link.mode_name} ({'armed' if link.armed else 'disarmed'})", None)
         self.stale += est.t_rx == self._last_est_t
         self._last_est_t = est.t_rx
+        self._age.update(est)
         # the ESO's time base is the tick schedule, so a late tick sees the state of its own
         # instant, not a jump (the command is late, the estimate is not)
-        s = est.extrapolated(t_tick, cfg.extrapolate_max)
+        age = self._age.age(est, t_tick)
+        s = est.extrapolated(t_tick, cfg.extrapolate_max, age=age)
         r, f = chunk.ref[k:k + 1], chunk.task_k[k:k + 1]
-        y = torch.as_tensor(s.y(), dtype=ctl.dtype)[None]
+        if age > cfg.coast_after and ctl.xh is not None:
+            # a sample this old (telemetry stalled, or delivered in a burst after a stall)
+            # would read to the ESO as a disturbance of ~ m v / (age dt): coast on the model
+            self.coasted += 1
+            y = None
+        else:
+            y = torch.as_tensor(s.y(), dtype=ctl.dtype)[None]
         u = ctl.step(y, r, f)
         gains = ctl.gains
         if not bool(torch.isfinite(u).all()):

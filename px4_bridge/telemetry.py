@@ -14,8 +14,10 @@ time it was valid at and the bridge-clock time it arrived. Sources:
 """
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass, replace
+from typing import Optional
 
 import numpy as np
 
@@ -45,14 +47,53 @@ class StateSample:
         """Measurement layout (15,): p, R row-major, W."""
         return np.concatenate((self.p, self.R.reshape(9), self.W))
 
-    def extrapolated(self, t_now: float, max_age: float = 0.05) -> "StateSample":
-        """The state ``min(t_now − t_rx, max_age)`` s later at constant v and Ω, so a
-        sample that is one telemetry period old does not read as a step to the ESO."""
-        age = min(max(t_now - self.t_rx, 0.0), max_age)
+    def extrapolated(self, t_now: float, max_age: float = 0.05, age: Optional[float] = None) -> "StateSample":
+        """The state ``min(age, max_age)`` s later at constant v and Ω, so a sample that is
+        one telemetry period old does not read as a step to the ESO; ``age`` defaults to
+        ``t_now − t_rx`` (see :class:`SampleAge` for an age that also counts late delivery)."""
+        age = min(max(t_now - self.t_rx if age is None else age, 0.0), max_age)
         if age == 0.0:
             return self
         return replace(self, p=self.p + self.v * age, R=self.R @ _exp_so3(self.W * age),
                        t_vehicle=self.t_vehicle + age, t_rx=self.t_rx + age)
+
+
+class SampleAge:
+    """How old a sample really is when it is used, on the bridge clock.
+
+    ``t_rx − t_vehicle`` is the bridge clock's offset from the vehicle's plus the sample's
+    delivery delay. Its running minimum over the last ``window`` s (monotone deque) is the
+    offset plus the shortest delay seen: a sample delivered later than that (a burst after a
+    stall of PX4, the link or this process) is known to be old by how much later, which
+    ``t_now − t_rx`` alone cannot tell. The constant part of the delay (EKF output latency)
+    is not observable from timestamps and is not counted. The window follows a slow drift
+    of the two clocks (``time_scale`` not exactly PX4's speed factor)."""
+
+    def __init__(self, window: float = 2.0):
+        self.window = float(window)
+        self._q = collections.deque()   # (t_rx, offset), offsets increasing
+        self._last = None
+
+    def update(self, sample: "StateSample"):
+        """Account for ``sample`` (once per sample; repeats are ignored)."""
+        key = (sample.t_vehicle, sample.t_rx)
+        if key == self._last:
+            return
+        self._last = key
+        off = sample.t_rx - sample.t_vehicle
+        q = self._q
+        while q and q[-1][1] >= off:
+            q.pop()
+        q.append((sample.t_rx, off))
+        while q[0][0] < sample.t_rx - self.window:
+            q.popleft()
+
+    def age(self, sample: "StateSample", t_now: float) -> float:
+        """Seconds from the moment ``sample`` would have arrived with the shortest delay
+        seen to ``t_now`` (``t_now − t_rx`` before any sample was accounted)."""
+        if not self._q:
+            return t_now - sample.t_rx
+        return t_now - (sample.t_vehicle + self._q[0][1])
 
 
 def _exp_so3(phi: np.ndarray) -> np.ndarray:
