@@ -4,5 +4,5 @@ Nothing is imported here, so ``import px4_bridge.link`` does not pull in torch a
 ``python -m px4_bridge.peer`` starts without the evaluation stack. Entry points:
 ``link.MavLink``, ``params.ParamClient`` / ``params.mc_gains``, ``offboard.OffboardLoop`` /
 ``offboard.OffboardSession``, ``backend.PX4Backend`` (``conf/backend/px4.yaml``) and the
-test peer ``peer.Px4Peer`` (``python -m px4_bridge.peer``).
+test peer ``peer.Px4Peer`` (the ``peer`` subpackage, ``python -m px4_bridge.peer``).
 """

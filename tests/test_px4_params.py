@@ -17,7 +17,7 @@ from px4_bridge.params import (GainStreamer, ParamClient, ParamError, mc_gains, 
                                thrust_to_normalised, torque_scale)
 from px4_bridge.setpoints import rates_setpoint
 from px4_bridge.peer import Px4Peer
-from px4_bridge.peer_control import AttitudeControl, RateControl
+from px4_bridge.peer.control import AttitudeControl, RateControl
 from px4_bridge.testing import free_udp_port
 
 
@@ -72,7 +72,7 @@ def test_random_loss_draws_per_message_type():
     """The peer's random loss draws each (direction, message type) from its own seeded RNG:
     whether the k-th PARAM_SET is lost does not depend on how much telemetry went before it."""
     from pymavlink.dialects.v20 import common as mav
-    from px4_bridge.peer_link import PeerEndpoint
+    from px4_bridge.peer.link import PeerEndpoint
 
     def param_fate(n_telemetry):
         ep = PeerEndpoint(free_udp_port(), loss=0.3, seed=11)

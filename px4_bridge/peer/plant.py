@@ -22,7 +22,7 @@ import torch
 
 from metatune_torch.evaluation.plant import EvalPlant, PlantParams
 
-from .convert import R_from_yaw, yaw_from_R
+from ..convert import R_from_yaw, yaw_from_R
 
 
 class GroundedPlant:

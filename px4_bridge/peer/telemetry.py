@@ -13,9 +13,9 @@ import math
 
 import numpy as np
 
-from . import px4
-from .convert import R_to_quat, euler_from_R
-from .peer_link import mavlink as M
+from .. import px4
+from ..convert import R_to_quat, euler_from_R
+from .link import mavlink as M
 
 DEFAULT_RATES = {"HEARTBEAT": 1.0, "ATTITUDE": 100.0, "ATTITUDE_QUATERNION": 50.0, "LOCAL_POSITION_NED": 30.0,
                  "ODOMETRY": 30.0, "EXTENDED_SYS_STATE": 5.0, "ATTITUDE_TARGET": 10.0,
@@ -28,7 +28,7 @@ NAN21 = [float("nan")] * 21
 
 
 def emit(peer, name: str):
-    """Send telemetry message ``name`` for ``peer`` (a ``peer.Px4Peer``) now."""
+    """Send telemetry message ``name`` for ``peer`` (a ``vehicle.Px4Peer``) now."""
     t, est = peer.t, peer.est
     ms = int(t * 1e3)
     if name == "HEARTBEAT":

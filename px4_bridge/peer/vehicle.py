@@ -1,6 +1,6 @@
 """A MAVLink peer that behaves like PX4 v1.16 SITL (SIH quad-X) for tests and demos.
 
-It speaks the subset of DESIGN.md §8 over real UDP on 127.0.0.1 only (``peer_link.py``):
+It speaks the subset of DESIGN.md §8 over real UDP on 127.0.0.1 only (``link.py``):
 
 * HEARTBEAT 1 Hz with PX4's custom modes (starts in AUTO.LOITER, "Hold"), arming,
   COMMAND_LONG / COMMAND_ACK (DO_SET_MODE, COMPONENT_ARM_DISARM, NAV_LAND,
@@ -21,9 +21,9 @@ It speaks the subset of DESIGN.md §8 over real UDP on 127.0.0.1 only (``peer_li
   EKF's 8 ms output period); HIL_STATE_QUATERNION (ground truth) and GPS_GLOBAL_ORIGIN
   on request.
 
-Messages are built in ``peer_telemetry.py``. The vehicle: ``peer_plant.GroundedPlant`` (the
+Messages are built in ``telemetry.py``. The vehicle: ``plant.GroundedPlant`` (the
 evaluation plant on a flat ground) flown by
-PX4-like loops (``peer_control``) driven by the MC_* / MPC_* parameters; normalised torque
+PX4-like loops (``control.py``) driven by the MC_* / MPC_* parameters; normalised torque
 and thrust become a wrench with PX4's allocation scale (``params.torque_scale``). The
 "EKF" output is the plant's latency-delayed measurement with noise (and an optional
 constant position bias) at 125 Hz. Physics, control and I/O run in one thread at
@@ -34,7 +34,6 @@ Run it: ``python -m px4_bridge.peer --remote-port 14540 --local-port 14580``.
 """
 from __future__ import annotations
 
-import argparse
 import logging
 import math
 import struct
@@ -45,14 +44,14 @@ import numpy as np
 
 from metatune_torch.vehicles import SIH_QUADX
 
-from . import px4
-from .clock import Clock
-from .convert import LocalProjection, R_from_yaw, R_to_quat, yaw_from_R
-from .params import normalised_to_thrust, torque_scale
-from .peer_control import AttitudeControl, PositionControl, RateControl
-from .peer_link import PeerEndpoint, mavlink as M
-from .peer_plant import GroundedPlant
-from .peer_telemetry import DEFAULT_RATES, MAX_RATES, MSG_NAMES, emit
+from .. import px4
+from ..clock import Clock
+from ..convert import LocalProjection, R_from_yaw, R_to_quat, yaw_from_R
+from ..params import normalised_to_thrust, torque_scale
+from .control import AttitudeControl, PositionControl, RateControl
+from .link import PeerEndpoint, mavlink as M
+from .plant import GroundedPlant
+from .telemetry import DEFAULT_RATES, MAX_RATES, MSG_NAMES, emit
 
 log = logging.getLogger(__name__)
 
@@ -159,7 +158,7 @@ class Px4Peer:
         return px4.mode_name(*self.mode)
 
     def drop(self, direction: str, msg_type: str, count: int = 1, skip: int = 0, **fields):
-        """Test hook: drop chosen messages exactly (``peer_link.PeerEndpoint.drop``); call after ``start``."""
+        """Test hook: drop chosen messages exactly (``link.PeerEndpoint.drop``); call after ``start``."""
         self.ep.drop(direction, msg_type, count, skip, **fields)
 
     def mute(self, downlink: Optional[bool] = None, uplink: Optional[bool] = None):
@@ -462,39 +461,3 @@ class Px4Peer:
 
     def _emit(self, name: str):
         emit(self, name)
-
-
-def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m px4_bridge.peer", description="PX4-like MAVLink peer on 127.0.0.1")
-    ap.add_argument("--remote-port", type=int, default=14540, help="companion's port (PX4 sends there)")
-    ap.add_argument("--local-port", type=int, default=14580, help="port the peer listens on")
-    ap.add_argument("--time-scale", type=float, default=1.0, help="vehicle seconds per wall second")
-    ap.add_argument("--rate", type=float, default=250.0, help="physics/control rate, Hz (vehicle time)")
-    ap.add_argument("--loss", type=float, default=0.0, help="packet loss probability, each direction")
-    ap.add_argument("--delay", type=float, default=0.0, help="one-way delay, s")
-    ap.add_argument("--jitter", type=float, default=0.0, help="extra uniform delay in [0, jitter] s (reorders)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--boot-delay", type=float, default=1.5, help="s before the first HEARTBEAT (PX4 ≈ 1.5 s)")
-    ap.add_argument("--est-bias", type=float, nargs=3, default=(0.0, 0.0, 0.0), help="estimate position bias, m NED")
-    ap.add_argument("--duration", type=float, default=None, help="stop after this many vehicle seconds")
-    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="initial parameter value")
-    ap.add_argument("-v", "--verbose", action="store_true")
-    a = ap.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    import torch
-    torch.set_num_threads(1)  # B = 1: more threads only add overhead, and the bridge shares the CPU
-    try:
-        params = {k: float(v) for k, v in (s.split("=", 1) for s in a.param)}
-    except ValueError:
-        ap.error("--param takes NAME=VALUE")
-    peer = Px4Peer(a.remote_port, a.local_port, time_scale=a.time_scale, rate_hz=a.rate, loss=a.loss, delay=a.delay,
-                   jitter=a.jitter, seed=a.seed, boot_delay=a.boot_delay, est_bias=tuple(a.est_bias),
-                   params=params, duration=a.duration)
-    try:
-        peer.run()
-    except KeyboardInterrupt:
-        log.info("peer: interrupted")
-
-
-if __name__ == "__main__":
-    main()

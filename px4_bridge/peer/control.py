@@ -13,7 +13,7 @@ These follow PX4 v1.16's structure closely enough that gains mean the same thing
   AUTO.LAND and position setpoints need: P on position, PID on velocity, acceleration ->
   thrust vector with ``MPC_THR_HOVER`` and the tilt limit ``MPC_TILTMAX_AIR``.
 
-Normalised torque and thrust become a wrench (N, N·m) in ``peer.py`` through
+Normalised torque and thrust become a wrench (N, N·m) in ``vehicle.py`` through
 ``params.torque_scale`` / ``params.normalised_to_thrust`` (PX4's normalised allocation).
 """
 from __future__ import annotations
@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from .convert import R_to_quat, quat_to_R
+from ..convert import R_to_quat, quat_to_R
 
 G = 9.80665  # PX4's CONSTANTS_ONE_G
 
