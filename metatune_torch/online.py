@@ -12,6 +12,13 @@ first tick, where ``x̂_0`` comes from ``y_0``), then ``u_k = h(x̂_k, r_k; θ)`
 and controller are built from the artefact's ``loop`` settings (controller limits, drag
 feed-forward, the observer's motor-lag model, the policy's rate limit:
 ``closed_loop.flight_modules``), so they are the modules the artefact was trained with.
+
+``engine``: ``"torch"`` steps those modules; ``"numpy"`` evaluates the same maps in float64
+numpy (``online_fast.FastLoop``: equal to round-off, ~10x cheaper per tick at B = 1, where
+torch's per-op dispatch is nearly the whole cost); ``"auto"`` (default) takes numpy where it
+applies (float64 on the CPU, the built-in observer and controller). Either way ``xh``, ``u``
+and ``gains`` are torch tensors (with numpy, CPU views of the arrays the step computed) and
+the policy is the torch module.
 """
 from __future__ import annotations
 
@@ -23,18 +30,29 @@ from . import layout as L
 from .artefact import Artefact
 from .closed_loop import flight_modules
 from .gain_sources import PolicyGains, rate_limit_steps, schedule_index
+from .online_fast import FastLoop, as_array, supported
 from .reference import initial_estimate
+
+ENGINES = ("auto", "torch", "numpy")
 
 
 class OnlineController:
     """Companion-side loop for B vehicles; ``n_steps`` sets the span of a gain schedule."""
 
     def __init__(self, artefact: Artefact, batch: int = 1, n_steps: Optional[int] = None,
-                 dtype=torch.float64, device=None):
+                 dtype=torch.float64, device=None, engine: str = "auto"):
+        if engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
         self.art, self.B = artefact, batch
         self.dtype, self.device = dtype, device
         self.observer, self.controller, rate_limit = flight_modules(artefact.vehicle, artefact.dt, artefact.eso,
                                                                     getattr(artefact, "loop", {}))
+        fast_ok = dtype == torch.float64 and torch.device(device or "cpu").type == "cpu" and \
+            supported(self.observer, self.controller)
+        if engine == "numpy" and not fast_ok:
+            raise ValueError("engine='numpy' needs dtype float64 on the CPU and the built-in observer/controller")
+        self.engine = "numpy" if (engine == "numpy" or (engine == "auto" and fast_ok)) else "torch"
+        self.fast = FastLoop(self.observer, self.controller) if self.engine == "numpy" else None
         if artefact.policy is not None:
             self.policy = artefact.policy.to(dtype=dtype, device=device)
             self.source = PolicyGains(self.policy, artefact.features, artefact.period_steps,
@@ -50,6 +68,9 @@ class OnlineController:
 
     def reset(self, xh0: Optional[torch.Tensor] = None):
         self.k, self.xh, self.u, self.gains = 0, xh0, None, None
+        self.desired = None  # numpy engine: R_d of the last step (GeometricController.desired;
+        #                      (B,3,3) array, or a row-major 9-list for one vehicle)
+        self._lists = {}
 
     def initial_estimate(self, y: torch.Tensor, v0: Optional[torch.Tensor] = None,
                          a0: Optional[torch.Tensor] = None) -> torch.Tensor:
@@ -68,6 +89,8 @@ class OnlineController:
         ``y = None``: no usable measurement this tick (telemetry late or lost): the ESO
         *coasts* on its nominal model (``observer.predicted_measurement``) instead of being
         corrected towards a stale sample, which it would read as a disturbance."""
+        if self.fast is not None:
+            return self._step_fast(y, r, task_k)
         if y is None:
             if self.xh is None:
                 raise ValueError("the first tick needs a measurement (y=None only after the observer started)")
@@ -78,6 +101,63 @@ class OnlineController:
             self.xh = self.observer.step(self.xh, self.u, y, self.gains[:, L.G_PSI])
         self.gains = self._gains(y, r, task_k)
         self.u = self.controller.step(self.xh, r, self.gains[:, L.G_THETA])
+        self.k += 1
+        return self.u
+
+    def _step_fast(self, y, r, task_k):
+        """:meth:`step` with ``online_fast.FastLoop`` in place of the torch modules (plain
+        floats for one vehicle, numpy arrays for B > 1)."""
+        if self.B == 1 and (y is None or y.shape[0] == 1):
+            return self._step_one(y, r, task_k)
+        fast = self.fast
+        if y is None:
+            if self.xh is None:
+                raise ValueError("the first tick needs a measurement (y=None only after the observer started)")
+            y_np = fast.predicted_measurement(as_array(self.xh))
+            y = torch.from_numpy(y_np)
+        else:
+            y_np = as_array(y)
+        if self.xh is None:
+            self.xh = self.initial_estimate(y, r[:, L.R_V], r[:, L.R_A])
+        elif self.u is not None:
+            self.xh = torch.from_numpy(fast.observe(as_array(self.xh), as_array(self.u), y_np,
+                                                    as_array(self.gains[:, L.G_PSI])))
+        self.gains = self._gains(y, r, task_k)
+        u, self.desired = fast.control(as_array(self.xh), as_array(r), as_array(self.gains[:, L.G_THETA]))
+        self.u = torch.from_numpy(u)
+        self.k += 1
+        return self.u
+
+    def _as_list(self, name, t):
+        """``t[0]`` as a list of floats, cached while ``t`` is the tensor this step made."""
+        c = self._lists.get(name)
+        if c is not None and c[0] is t:
+            return c[1]
+        v = t[0].tolist()
+        self._lists[name] = (t, v)
+        return v
+
+    def _step_one(self, y, r, task_k):
+        fast = self.fast
+        if y is None:
+            if self.xh is None:
+                raise ValueError("the first tick needs a measurement (y=None only after the observer started)")
+            y1 = fast.predicted_measurement1(self._as_list("xh", self.xh))
+            y = torch.tensor([y1], dtype=torch.float64)
+        else:
+            y1 = y[0].tolist()
+        if self.xh is None:
+            self.xh = self.initial_estimate(y, r[:, L.R_V], r[:, L.R_A])
+        elif self.u is not None:
+            xh1 = fast.observe1(self._as_list("xh", self.xh), self._as_list("u", self.u), y1,
+                                self._as_list("gains", self.gains)[12:18])
+            self.xh = torch.tensor([xh1], dtype=torch.float64)
+            self._lists["xh"] = (self.xh, xh1)
+        self.gains = self._gains(y, r, task_k)
+        u1, Rd = fast.control1(self._as_list("xh", self.xh), r[0].tolist(), self._as_list("gains", self.gains)[:12])
+        self.u = torch.tensor([u1], dtype=torch.float64)
+        self._lists["u"] = (self.u, u1)
+        self.desired = Rd
         self.k += 1
         return self.u
 
