@@ -10,32 +10,52 @@ a plain loop over steps:
   ``make_fx`` (the loop's constants are baked in; ``_fingerprint`` of the loop is part of
   the cache key, so a changed vehicle or gain bound compiles anew) and handed to
   inductor's ``compile_fx``. The result is called directly: no dynamo frame, no guard
-  evaluation, no per-call Python wrapper beyond AOT's thin runtime wrapper. A step then
-  costs about what its kernels cost (measured in ``benchmarks/compiled_speed.py``);
+  evaluation, no per-call Python wrapper beyond AOT's runtime wrapper;
+* **lanes: the batch innermost** (:mod:`.compiled_lanes`, issue 15) — the traced graph is
+  rewritten so that every tensor is one ``(B,)`` row (a ``(B, 3)`` slice becomes three
+  rows; views, ``cat``, ``stack`` and reshapes only move rows around; the small sums,
+  norms, cross products and constant ``mm`` unroll into row arithmetic). Inputs and
+  outputs are feature-major ``(n, B)``, and the sweeps keep every series in one
+  ``(K, n, B)`` buffer (returned as a ``(B, K, n)`` view), which the adjoint's sweep reads
+  back per step without a copy. Inductor then fuses the step into a few loops over the
+  batch with contiguous loads, so its vector code (``vec_isa_ok=True``) pays; before, with
+  batch-first rows, ~90 loop nests of mixed shapes per forward step were scalar or gathered;
 * **few, fat kernels** — tiny ``@`` / ``bmm`` / ``baddbmm`` products (inner size <= 4, the
-  3×3 rotations) are unrolled into multiply-adds while tracing (:class:`_UnrollSmallMatmuls`),
-  so they fuse with their neighbours instead of being ~10 µs ATen calls, and ``torch.cat``
-  is lowered pointwise;
-* **C++ all the way and cheap code generation** — the wrapper that calls the kernels is
-  C++ (``cpp_wrapper``), intermediates come from one pooled allocation per call
-  (``memory_planning``), and the kernels are scalar (``vec_isa_ok=False``): at B = 64,
-  vectorised kernels measured slower (169 vs 133 µs forward, 418 vs 261 µs adjoint step,
-  in two runs minutes apart) and took three times as long to compile (56 + 86 s vs 21 + 28 s):
-  with batch-first ``(B, n)`` rows the vector loads are gathers.
+  3×3 rotations) are unrolled into multiply-adds while tracing (:class:`_UnrollSmallMatmuls`);
+  every row with several users is stored once rather than inlined into each
+  (``realize_reads_threshold=0``: inlining made inductor's code generation ten times as
+  long and the code as slow); output rows are computed straight into their slice of the
+  output (``force_pointwise_cat=False``; the pointwise cat of ~95 rows was a chain of
+  selects per element, 0.9 ms a step);
+* **C++ all the way** — the wrapper that calls the kernels is C++ (``cpp_wrapper``),
+  intermediates come from pooled allocations (``memory_planning``).
 
-Measured and not taken (B = 64, float32, one thread, this 2-core VM): a whole-sweep
-variant (the step inside ``torch._higher_order_ops.scan``, one call for all ``N`` steps)
-was no faster per step (148 µs forward) and took ~100 s to compile cold, because the scan
-body is traced four times on its way to a C++ while-loop; 3×3 products as
-``(a[..., None] * b[..., None, :, :]).sum(-2)`` compiled 8 % faster but ran 13 % slower;
-``-ffp-contract=fast`` gained 3–5 % at the price of eager-different rounding. The two
-single-step graphs compile in about 50 s cold; inductor's FX graph cache makes a later
-process start in seconds. What a step costs now is the kernels themselves (about 2.3 µs
-per task-step forward, 5 µs adjoint at B = 64), plus the Python wrapper AOT puts around
-each call and the sweeps' O(N) copies (about 30 % of a loss + gradient together).
+Measured (B = 64, float32, one thread, this 2-core VM shared with other work, CPU time):
+per call, forward step 100 -> 47-62 µs and adjoint step 280 -> 150 µs (lanes vs the
+batch-first graph, scalar); at B = 16 the lane forward step costs 55 µs and at B = 256
+76 µs, so ~50 µs of a call is fixed: the C++ wrapper makes a tensor handle for each of the
+~300 row buffers and output slices, plus AOT's Python wrapper. End to end at 64 × 2000 in
+one side-by-side run: forward rollout 558 -> 386 ms, loss + gradient 1380 -> 950 ms. Of a
+loss + gradient the compiled calls are now about half; the rest is the Python loop over
+steps (~30 µs a step), stacking the per-step results (~100 ms) and the input validation and
+crash checks over the whole trajectory (``isfinite`` over ``x``: ~130 ms), outside this file.
+Cold compile of the two lane graphs: ~17 + 44 s (vector code; scalar code compiled the
+forward in 21 instead of 30 s at the same speed at B = 64); a batch size not seen before
+compiles anew, and inductor's FX graph cache makes a later process start in seconds.
 
-Numbers equal the eager engine's up to round-off (the unrolled 3×3 products add in the
-order of a naive product): float64 agrees to ~1e-14 relative over the tests' rollouts.
+Measured and not taken: the batch-first graph traced on feature-major inputs (inductor
+keeps most buffers batch-first, 96 vs 100 µs, vector code 114 µs); the lane graph writing
+its outputs into preallocated buffers in place (``copy_`` into input views: 127 vs 63 µs,
+the rows are copied once more); calling inductor's ``compile_fx_inner`` directly without
+AOT's wrapper (slower, 513 vs 386 ms forward, and not cached across processes); a
+whole-sweep variant (the step inside ``torch._higher_order_ops.scan``) was no faster per
+step and took ~100 s to compile; ``-ffp-contract=fast`` gained 3–5 % at the price of
+eager-different rounding. A graph the lane rewrite does not know (a user module with an op
+along the batch) is compiled batch-first as before (raises ``NotLanes`` inside, transposed
+at the boundary).
+
+Numbers equal the eager engine's up to round-off (unrolled products and sums add in a naive
+order): float64 agrees to ~1e-15 relative per step and to 1e-12 over the tests' rollouts.
 """
 from __future__ import annotations
 
@@ -49,7 +69,7 @@ import torch
 from torch.overrides import TorchFunctionMode
 
 from .closed_loop import ClosedLoop, closed_loop_step, closed_loop_step_vjp
-from .engines import sweep, sweep_vjp
+from .compiled_lanes import NotLanes, lanes
 
 # inductor settings for every graph of this engine on CPU (part of the FX-graph-cache key)
 INDUCTOR_OPTIONS = {
@@ -60,8 +80,19 @@ INDUCTOR_OPTIONS = {
     "memory_planning": True,             # intermediates in one pooled allocation: one malloc per
                                          # call instead of ~80 (about 12 % faster per step here)
 }
+# the lane graphs (compiled_lanes.py: every tensor one (B,) row, feature-major in and out)
+LANE_OPTIONS = {
+    "cpp_wrapper": True,
+    "cpp_wrapper_build_separate": True,
+    "cpp.vec_isa_ok": True,              # the batch is the contiguous innermost loop: vector code pays
+    "force_pointwise_cat": False,        # outputs: each row computed straight into its slice
+    "realize_reads_threshold": 0,        # store every row that has several users instead of
+                                         # inlining it into each (code size and time blew up 10x)
+    "memory_planning": True,
+}
 # on CUDA inductor's defaults (Triton kernels); not measured here, no device was lent
 INDUCTOR_OPTIONS_CUDA = {"force_pointwise_cat": True}
+_B_TRACE = 1009  # the batch size of the analysis trace: a prime no feature size is a multiple of
 
 _SMALL_MATMUL = 4  # unroll products whose inner and output matrix sizes are at most this
 _MATMULS = {torch.matmul, torch.Tensor.matmul, torch.Tensor.__matmul__, torch.bmm, torch.Tensor.bmm}
@@ -180,61 +211,117 @@ class CompiledEngine:
         return graph
 
     def _compile(self, fn, args):
+        """``fn(loop, *args)`` compiled as a function of feature-major arguments: each ``(B, n)``
+        argument and result as ``(n, B)``, ``(B,)`` as is (see :mod:`.compiled_lanes`)."""
         from torch._inductor.compile_fx import compile_fx
         from torch.fx.experimental.proxy_tensor import make_fx
         from torch.fx.passes.dialect.common.cse_pass import CSEPass
 
         loop = self.loop
+        fm = [_fm(a) for a in args]
+        cuda = args[0].device.type == "cuda"
         try:
             with torch.no_grad():
                 # one eager call first: modules that cache constant tensors on first use
                 # (per dtype/device) then hand real tensors to the trace, which bakes them in
                 fn(loop, *args)
                 with _UnrollSmallMatmuls():
+                    if not cuda:
+                        try:
+                            return self._compile_lanes(fn, args, fm)
+                        except NotLanes:
+                            pass  # a user module the lane rewrite does not know: as it is
                     gm = make_fx(lambda *a: fn(loop, *a), tracing_mode="fake", _allow_non_fake_inputs=True)(*args)
                 # the hand VJPs recompute forward pieces the step shares (12 % of the adjoint
                 # step's nodes): merged before inductor, whose time grows with the graph
                 gm = CSEPass()(gm).graph_module
-                opts = INDUCTOR_OPTIONS_CUDA if args[0].device.type == "cuda" else INDUCTOR_OPTIONS
+                opts = INDUCTOR_OPTIONS_CUDA if cuda else INDUCTOR_OPTIONS
                 with torch._inductor.config.patch(opts):
-                    return compile_fx(gm, list(args))
+                    graph = compile_fx(gm, list(args))
+                return lambda *a: tuple(_fm(o) for o in graph(*(_bf(t) for t in a)))
         except Exception as e:  # tracing or compiling a user module can fail in many ways
             first = str(e).strip().splitlines()[0] if str(e).strip() else ""
             raise RuntimeError(f"the compiled engine failed to compile {fn.__name__} ({type(e).__name__}: "
                                f"{first}); use path='eager' instead") from e
 
-    # ---- one step -------------------------------------------------------------------------
+    def _compile_lanes(self, fn, args, fm):
+        from torch._inductor.compile_fx import compile_fx
+        from torch.fx.experimental.proxy_tensor import make_fx
+
+        loop = self.loop
+        wide = [torch.empty(_B_TRACE, *a.shape[1:], dtype=a.dtype, device=a.device) for a in args]
+        gm = make_fx(torch.func.functionalize(lambda *a: fn(loop, *a), remove="mutations_and_views"),
+                     tracing_mode="fake", _allow_non_fake_inputs=True)(*wide)
+        gm = make_fx(lanes(gm, _B_TRACE), tracing_mode="fake", _allow_non_fake_inputs=True)(*fm)
+        with torch._inductor.config.patch(LANE_OPTIONS):
+            return compile_fx(gm, list(fm))
+
+    # ---- one step ----------------------------------------------------------------------
     def step(self, x, xh, r, d, n_next, gains):
-        args = tuple(a.contiguous() for a in (x, xh, r, d, n_next, gains))
+        args = (x, xh, r, d, n_next, gains)
         _refuse_graphs(args)
         with torch.no_grad():
-            return tuple(self._graph(closed_loop_step, args)(*args))
+            return tuple(_bf(o) for o in self._graph(closed_loop_step, args)(*(_fm(a) for a in args)))
 
     def step_vjp(self, x, xh, u, y_next, x_next, r, d, n_next, gains, w, lam_x, lam_xh):
-        args = tuple(a.contiguous() for a in (x, xh, u, y_next, x_next, r, d, n_next, gains, w, lam_x, lam_xh))
+        args = (x, xh, u, y_next, x_next, r, d, n_next, gains, w, lam_x, lam_xh)
         _refuse_graphs(args)
         with torch.no_grad():
-            return tuple(self._graph(closed_loop_step_vjp, args)(*args))
+            return tuple(_bf(o) for o in self._graph(closed_loop_step_vjp, args)(*(_fm(a) for a in args)))
 
     # ---- sweeps ---------------------------------------------------------------------------
     def steps(self, x, xh, r, d, n_next, gains):
         _refuse_graphs((x, xh, r, d, n_next, gains))
         with torch.no_grad(), _no_gc():
-            series = _time_major(r, d, n_next, gains)
-            x, xh = x.contiguous(), xh.contiguous()
-            return sweep(self._graph(closed_loop_step, (x, xh, *(s[0] for s in series))), x, xh, series)
+            series = [feature_major(t) for t in (r, d, n_next, gains)]
+            run = self._graph(closed_loop_step, (x, xh, *(t[:, 0] for t in (r, d, n_next, gains))))
+            x, xh = _fm(x), _fm(xh)
+            outs = []
+            for args in zip(*series):
+                out = run(x, xh, *args)
+                x, xh = out[2], out[4]
+                outs.append(out)
+            return tuple(_stack_fm(s) for s in zip(*outs))
 
     def steps_vjp(self, x, xh, u, y_next, x_next, r, d, n_next, gains, w, lam_x, lam_xh):
-        _refuse_graphs((x, xh, u, y_next, x_next, r, d, n_next, gains, w, lam_x, lam_xh))
+        series = (x, xh, u, y_next, x_next, r, d, n_next, gains)
+        _refuse_graphs((*series, w, lam_x, lam_xh))
         with torch.no_grad(), _no_gc():
-            series = _time_major(x, xh, u, y_next, x_next, r, d, n_next, gains)
-            w, lam_x, lam_xh = w.contiguous(), lam_x.contiguous(), lam_xh.contiguous()
-            run = self._graph(closed_loop_step_vjp, (*(s[0] for s in series), w, lam_x, lam_xh))
-            return sweep_vjp(run, series, w, lam_x, lam_xh)
+            run = self._graph(closed_loop_step_vjp, (*(t[:, 0] for t in series), w, lam_x, lam_xh))
+            series = [feature_major(t) for t in series]
+            w, lam_x, lam_xh = w.contiguous(), _fm(lam_x), _fm(lam_xh)
+            grads = []
+            for args in reversed(list(zip(*series))):
+                lam_x, lam_xh, *g = run(*args, w, lam_x, lam_xh)
+                grads.append(g)
+            grads.reverse()
+            return (_bf(lam_x), _bf(lam_xh), *(_stack_fm(s) for s in zip(*grads)))
 
 
-def _time_major(*series):
-    """``(B, K, n) ->`` K contiguous ``(B, n)`` views per series, which the compiled graphs
-    take without a further copy. A series stored time-major (a transposed view, as the
-    sweeps return them) is not copied at all."""
-    return tuple(t.detach().transpose(0, 1).contiguous().unbind(0) for t in series)
+def _fm(t):
+    """``(B, n) -> (n, B)`` contiguous (no copy if it is a transposed view of one); ``(B,)`` as is."""
+    t = t.detach()
+    return t.t().contiguous() if t.dim() == 2 else t.contiguous()
+
+
+def _bf(t):
+    """``(n, B) -> (B, n)``, a transposed view."""
+    return t.t() if t.dim() == 2 else t
+
+
+def feature_major(t):
+    """A series ``(B, K, n)`` -> K ``(n, B)`` contiguous steps, from one ``(K, n, B)`` copy;
+    none if ``t`` is already a view of that layout (as the sweeps return them), and a
+    single step repeated if ``t`` is constant in time (an expanded fixed-gain schedule)."""
+    t = t.detach()
+    K = t.shape[1]
+    if K > 1 and t.stride(1) == 0:
+        return [t[:, 0].t().contiguous()] * K
+    return t.permute(1, 2, 0).contiguous().unbind(0)
+
+
+def _stack_fm(steps):
+    """K per-step ``(n, B)`` (or ``(B,)``) results -> ``(B, K, n)`` (``(B, K)``), a view of
+    a ``(K, n, B)`` stack: the adjoint's sweep reads it back per step without a copy."""
+    st = torch.stack(steps, 0)
+    return st.permute(2, 0, 1) if st.dim() == 3 else st.t()

@@ -79,6 +79,10 @@ def _join(chunks, first=None):
     reads it per step without a copy."""
     if first is None and len(chunks) == 1:
         return chunks[0]
+    if chunks[0].dim() == 3 and chunks[0].stride(0) == 1:  # feature-major (K, n, B) storage (the
+        # compiled engine's): kept, so that the adjoint's sweep reads it back without a copy either
+        parts = ([] if first is None else [first.t()[None]]) + [c.permute(1, 2, 0) for c in chunks]
+        return torch.cat(parts, 0).permute(2, 0, 1)
     parts = ([] if first is None else [first[None]]) + [c.transpose(0, 1) for c in chunks]
     return torch.cat(parts, 0).transpose(0, 1)
 
