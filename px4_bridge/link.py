@@ -9,6 +9,12 @@ PX4's offboard/API link sends to UDP 14540 on the companion's host, so the defau
 listens there (``udpin:127.0.0.1:14540``); any pymavlink URL works (``udpout:``, ``tcp:``,
 a serial device for HIL). The link speaks MAVLink 2 (ODOMETRY has no MAVLink 1 form).
 
+Decoding: on a UDP server URL (``udpin:``) the receive path reads the datagrams itself and,
+with ``decode="used"`` (default), drops every packet whose message id is not in ``WANTED``
+on its header (``keep_wanted``): PX4 sends ~520 messages/s of ~29 types, the bridge reads
+~7 of them. Dropped packets are counted by type in ``counts``; ``decode="all"`` decodes
+everything. Other URL kinds decode everything.
+
 Threads: the receive thread parses under the I/O lock and updates the telemetry and the
 tables of acks and parameters; every send goes through the same lock (pymavlink's
 connection objects are not thread-safe). Waiters sleep on one condition variable.
@@ -49,6 +55,46 @@ MSG_IDS = {"HEARTBEAT": 0, "ATTITUDE": 30, "ATTITUDE_QUATERNION": 31, "LOCAL_POS
            "GPS_GLOBAL_ORIGIN": 49, "ATTITUDE_TARGET": 83, "HIL_STATE_QUATERNION": 115,
            "EXTENDED_SYS_STATE": 245, "ODOMETRY": 331}
 
+# The message types ``MavLink._handle`` uses; on a UDP server link (``udpin:``, PX4's offboard
+# port) every other type is dropped on its header before pymavlink decodes it (``decode="used"``):
+# PX4 v1.16 sends ~520 messages/s of ~29 types on that link, of which the bridge reads a
+# handful, and decoding them all cost 9-16 % of a core in Python. Dropped types are still
+# counted (``MavLink.counts``, from the header), so ``message_rates`` sees them.
+WANTED = frozenset(MSG_IDS[n] for n in ("HEARTBEAT", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "GPS_GLOBAL_ORIGIN",
+                                        "HIL_STATE_QUATERNION", "EXTENDED_SYS_STATE", "ODOMETRY")) | frozenset(
+    (22, 77, 253))  # PARAM_VALUE, COMMAND_ACK, STATUSTEXT
+
+
+def keep_wanted(data: bytes, wanted=WANTED, skipped: Optional[dict] = None) -> bytes:
+    """``data`` (one datagram of MAVLink 1/2 packets) without the packets whose message id is
+    not in ``wanted``; ``skipped[msgid]`` counts those. Anything that does not parse as whole
+    packets (garbage, a truncated packet) is passed on from there unchanged, for pymavlink's
+    own parser to deal with. Returns ``data`` itself when nothing is dropped."""
+    n, i, keep, dropped = len(data), 0, [], False
+    while i < n:
+        magic = data[i]
+        if magic == 0xFD and i + 10 <= n:
+            size = 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+            msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+        elif magic == 0xFE and i + 6 <= n:
+            size, msgid = 8 + data[i + 1], data[i + 5]
+        else:
+            break
+        if i + size > n:
+            break
+        if msgid in wanted:
+            keep.append(data[i:i + size])
+        else:
+            dropped = True
+            if skipped is not None:
+                skipped[msgid] = skipped.get(msgid, 0) + 1
+        i += size
+    if not dropped:
+        return data
+    if i < n:
+        keep.append(data[i:])
+    return b"".join(keep)
+
 
 class LinkError(RuntimeError):
     """The vehicle refused or the link failed."""
@@ -70,7 +116,11 @@ class MavLink:
     ACK_GRACE = 0.5  # s after an acked mode/arming change in which older HEARTBEATs are ignored
 
     def __init__(self, url: str = DEFAULT_URL, *, source_system: int = 255, source_component: int = 190,
-                 heartbeat_hz: float = 1.0, clock: Optional[Clock] = None, estimate_source: str = "auto"):
+                 heartbeat_hz: float = 1.0, clock: Optional[Clock] = None, estimate_source: str = "auto",
+                 decode: str = "used"):
+        if decode not in ("used", "all"):
+            raise ValueError(f"decode must be 'used' or 'all', got {decode!r}")
+        self.decode = decode
         if estimate_source not in ("auto", "odometry", "lpn+att"):
             raise ValueError(f"estimate_source must be auto, odometry or lpn+att, got {estimate_source!r}")
         if not heartbeat_hz > 0:
@@ -101,6 +151,7 @@ class MavLink:
         self.params = {}                      # name -> (value, bridge time, PARAM_VALUE count)
         self.acks = {}                        # command -> (result, bridge time, seq)
         self.counts = defaultdict(int)
+        self._skipped = {}                    # msgid -> packets dropped undecoded since the last count
         self._seq = 0
         self._last = {}                       # latest raw message by type
         self._odom_t = None
@@ -150,12 +201,23 @@ class MavLink:
                 self._note_foreign(addr, None, None)
                 return ""
             self._rx_address = addr
+            if self.decode == "used":
+                data = keep_wanted(data, WANTED, self._skipped)
+                if self._skipped:
+                    self._count_skipped()
             if self.peer_address is None or addr == self.peer_address:
                 conn.clients.add(addr)
                 conn.clients_last_alive[addr] = time.time()
             return data
 
         conn.recv = recv
+
+    def _count_skipped(self):
+        with self._cv:
+            for msgid, k in self._skipped.items():
+                cls = M.mavlink_map.get(msgid)
+                self.counts[cls.msgname if cls is not None else f"MSG_{msgid}"] += k
+            self._skipped.clear()
 
     def _note_foreign(self, addr, sysid, compid):
         key = (addr, sysid, compid)

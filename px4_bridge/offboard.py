@@ -42,10 +42,15 @@ from . import setpoints
 from .convert import R_from_yaw, R_to_quat, yaw_from_R
 from .leadin import Chunk
 from .link import LinkError, MavLink, SetpointStreamer
-from .params import GainStreamer, ParamClient, mc_gains, thrust_to_normalised, torque_scale
+from .params import (GainStreamer, ParamClient, mc_gain_bounds, mc_gains, mode_params, thrust_to_normalised,
+                     torque_scale)
 from .telemetry import SampleAge
 
 log = logging.getLogger(__name__)
+
+_WHY = {"MC_YAW_TQ_CUTOFF": "PX4's 2 Hz low-pass of the yaw torque would lag the companion's yaw loop by 80 ms: "
+                            "on PX4 SITL it made the yaw rate oscillate at 1.25 Hz with the motors saturated",
+        "MC_BAT_SCALE_EN": "battery scaling would rescale the torque and thrust the setpoint was computed for"}
 
 
 @dataclass
@@ -315,15 +320,29 @@ class OffboardLoop:
         return got
 
     def apply_gains(self, gains: torch.Tensor) -> tuple:
-        """Set PX4's MC_* from gains (18,) (k_R = [6:9], k_Ω = [9:12]); returns (values, clamped)."""
+        """Set PX4's MC_* from gains (18,) (k_R = [6:9], k_Ω = [9:12]) and the parameters the
+        mode depends on (``params.mode_params``: in rates mode MC_YAW_TQ_CUTOFF = 0,
+        MC_BAT_SCALE_EN = 0); all confirmed, their originals on disk first, restored at the
+        end. Returns (values set, MC_* values the gains asked for outside PX4's range)."""
         g = gains.detach().cpu().double().reshape(-1).numpy()
-        values, clamped = mc_gains(g[L.G_KR], g[L.G_KW], self.vehicle, self.cfg.mode)
+        mode = self.cfg.mode
+        _, _, notes = mc_gain_bounds(self.vehicle, mode).project(g[L.G_KR], g[L.G_KW])
+        values, clamped = mc_gains(g[L.G_KR], g[L.G_KW], self.vehicle, mode)
+        what = ("the companion's torque is unchanged (the rate setpoint divides by the confirmed MC_*RATE_P); "
+                "PX4's own gyro damping on that axis is the bound" if mode == "rates" else
+                "PX4's attitude/rate loops fly the bound")
+        for n in notes:
+            log.warning("px4: gain %s (outside what PX4's MC_* ranges can express: params.mc_gain_bounds): %s",
+                        n, what)
         for c in clamped:
-            log.info("MC gain clamped to PX4's range: %s", c)
-        self.params.set_many(values)
+            log.info("px4: MC value at PX4's range: %s", c)
+        extra = mode_params(mode)
+        for name, v in extra.items():
+            log.info("px4: %s mode: %s = %g (%s)", mode, name, v, _WHY.get(name, "the setpoint form needs it"))
+        self.params.set_many({**values, **extra})
         self.rate_gain = torque_scale(self.vehicle) * np.array(
             [self.params.current[n] for n in ("MC_ROLLRATE_P", "MC_PITCHRATE_P", "MC_YAWRATE_P")])
-        return values, clamped
+        return {**values, **extra}, clamped
 
     def start_gain_streaming(self):
         on = self.cfg.stream_gains == "on" or (self.cfg.stream_gains == "auto" and self.cfg.mode == "attitude"
@@ -396,7 +415,8 @@ class OffboardLoop:
             raise _abort(Diverged, f"tilt beyond {cfg.max_tilt_deg} deg", cfg.on_divergence)
         if k % self.send_every == 0:
             if cfg.mode == "attitude":
-                q, thr = setpoints.attitude_setpoint(ctl.controller, ctl.xh, r, gains[:, L.G_THETA], u, self.vehicle)
+                q, thr = setpoints.attitude_setpoint(ctl.controller, ctl.xh, r, gains[:, L.G_THETA], u, self.vehicle,
+                                                     Rd=getattr(ctl, "desired", None))
                 link.send_attitude_target(self.type_mask, q=q, thrust=thr)
             else:
                 rates, thr = setpoints.rates_setpoint(u, ctl.xh[0, L.XH_W].numpy(), self.rate_gain, self.vehicle,

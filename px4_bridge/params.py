@@ -48,6 +48,26 @@ damping. Example, SIH with k_R = (4, 4, 2), k_Ω = (0.8, 0.8, 0.5) (``gains.DEFA
 this was written): MC_ROLL_P = MC_PITCH_P = 5.0, MC_YAW_P = 4.0, MC_ROLLRATE_P = 0.283,
 MC_YAWRATE_P = 0.6 (1.25 clamped), next to PX4's stock 6.5 / 2.8 / 0.15 / 0.2.
 
+PX4's ranges by construction (:func:`mc_gain_bounds`): the MC_* ranges of ``px4.PARAMS``
+pulled back through the mapping give per-axis bounds on the gains, ``k_Ω ∈ S ∘ [P_rate,lo,
+P_rate,hi]`` and, in attitude mode, ``k_R ≤ P_att,hi ∘ k_Ω`` (``k_R/k_Ω ≤ MC_*_P``'s max).
+:func:`mc_gains` maps gains inside them to values inside PX4's ranges; gains outside
+are first put on the nearest bound (:meth:`McGainBounds.project`) and each one is reported
+(logged, ``FlightLog.info["mc_clamped"]``) with what it does: in rates mode the companion's
+torque is unchanged (the rate setpoint divides by the confirmed ``P_rate``), only PX4's own
+gyro damping on that axis is the bound instead of ``k_Ω``; in attitude mode PX4 flies the
+projected gains. For the SIH quad-X: k_Ω,x ∈ [0.028, 1.41], k_Ω,y ∈ [0.028, 1.70],
+k_Ω,z ∈ (0, 0.24] N·m·s/rad (training's default bounds allow up to 2.0 on every axis).
+
+Parameters each mode depends on (:func:`mode_params`), owned by the bridge like the gains
+(read, originals on disk, set, confirmed, restored): in rates mode ``MC_YAW_TQ_CUTOFF = 0``
+(PX4 low-passes the rate controller's yaw torque output at 2 Hz by default, in every mode:
+``MulticopterRateControl::Run``, v1.16.0 line 223; behind the companion's yaw loop that 80 ms
+lag made the yaw rate oscillate at 1.25 Hz on PX4 SITL with the motors saturated in 62-69 %
+of the samples; with 0 it was 4-10 %) and ``MC_BAT_SCALE_EN = 0`` (battery scaling would
+rescale the torque and thrust the setpoint was computed for). In attitude mode PX4 closes
+the yaw loop itself and keeps its filter.
+
 Thrust: ``u = f / (4 · max_rotor_thrust)`` (PX4's collective thrust 0..1; hover 9.81/20 = 0.49
 for SIH, which DESIGN §8 measured to within 2 %).
 """
@@ -98,9 +118,71 @@ def normalised_to_thrust(u: float, vehicle) -> float:
     return float(u) * 4.0 * vehicle.max_rotor_thrust
 
 
+# what each setpoint mode needs PX4 to hold besides the gains (module docstring)
+MODE_PARAMS = {"rates": {"MC_YAW_TQ_CUTOFF": 0.0, "MC_BAT_SCALE_EN": 0.0}, "attitude": {}}
+_AXES = ("x", "y", "z")
+
+
+def mode_params(mode: str) -> Dict[str, float]:
+    """PX4 parameters the setpoint ``mode`` depends on, with the values the bridge sets."""
+    if mode not in MODE_PARAMS:
+        raise ValueError(f"mode must be one of {sorted(MODE_PARAMS)}, got {mode!r}")
+    return dict(MODE_PARAMS[mode])
+
+
+class McGainBounds:
+    """Per-axis bounds on ``k_R`` and ``k_Ω`` (3,) inside which :func:`mc_gains` gives MC_*
+    values inside PX4's ranges; ``kR_per_kW_hi`` (attitude mode) bounds ``k_R / k_Ω``."""
+
+    def __init__(self, kW_lo, kW_hi, kR_per_kW_hi=None):
+        self.kW_lo, self.kW_hi = np.asarray(kW_lo, dtype=np.float64), np.asarray(kW_hi, dtype=np.float64)
+        self.kR_per_kW_hi = None if kR_per_kW_hi is None else np.asarray(kR_per_kW_hi, dtype=np.float64)
+
+    def kR_hi(self, kW) -> np.ndarray:
+        """Largest ``k_R`` per axis for this ``k_Ω`` (inf in rates mode)."""
+        if self.kR_per_kW_hi is None:
+            return np.full(3, np.inf)
+        return self.kR_per_kW_hi * np.asarray(kW, dtype=np.float64)
+
+    def project(self, kR, kW) -> tuple:
+        """``(k_R, k_Ω, notes)``: the gains put on the nearest bound per axis (k_Ω first,
+        then k_R for that k_Ω), and one note per gain that moved."""
+        kR, kW = np.asarray(kR, dtype=np.float64).copy(), np.asarray(kW, dtype=np.float64).copy()
+        notes = []
+        for i, a in enumerate(_AXES):
+            w = min(max(kW[i], self.kW_lo[i]), self.kW_hi[i])
+            if not math.isclose(w, kW[i], rel_tol=1e-9, abs_tol=1e-12):
+                notes.append(f"k_Ω,{a} {kW[i]:.4g} outside [{self.kW_lo[i]:.4g}, {self.kW_hi[i]:.4g}] -> {w:.4g}")
+                kW[i] = w
+        hi = self.kR_hi(kW)
+        for i, a in enumerate(_AXES):
+            r = min(max(kR[i], 0.0), hi[i])
+            if not math.isclose(r, kR[i], rel_tol=1e-9, abs_tol=1e-12):
+                notes.append(f"k_R,{a} {kR[i]:.4g} outside [0, {hi[i]:.4g}] -> {r:.4g}")
+                kR[i] = r
+        return kR, kW, notes
+
+
+def mc_gain_bounds(vehicle, mode: str = "rates") -> McGainBounds:
+    """The gains for which every MC_* value :func:`mc_gains` sets lies in PX4's range
+    (``px4.PARAMS``): ``k_Ω ∈ S ∘ [MC_*RATE_P lo, hi]`` and, in attitude mode,
+    ``k_R ≤ MC_*_P hi ∘ k_Ω``. A lower bound of 0 is kept as 0 (``k_Ω > 0`` is required anyway)."""
+    if mode not in ("attitude", "rates"):
+        raise ValueError(f"mode must be 'attitude' or 'rates', got {mode!r}")
+    S = torque_scale(vehicle)
+    lo = np.array([px4.PARAMS[n].lo or 0.0 for n in RATE_P]) * S
+    hi = np.array([np.inf if px4.PARAMS[n].hi is None else px4.PARAMS[n].hi for n in RATE_P]) * S
+    ratio = None
+    if mode == "attitude":
+        ratio = np.array([np.inf if px4.PARAMS[n].hi is None else px4.PARAMS[n].hi for n in ATT_P])
+    return McGainBounds(lo, hi, ratio)
+
+
 def mc_gains(kR, kW, vehicle, mode: str = "rates") -> tuple:
     """MC_* values for controller gains ``k_R`` (N·m/rad) and ``k_Ω`` (N·m/(rad/s)), each (3,)
-    body FRD, and the names that had to be clamped into PX4's range.
+    body FRD, and ``"NAME wanted -> set"`` for each value the gains asked for outside PX4's
+    range (the gains are projected into :func:`mc_gain_bounds` first, so every value set is
+    inside PX4's range by construction).
 
     ``mode`` "attitude": attitude P and rate P (I, D, FF left as they are);
     "rates": rate P with I = D = FF = 0 (see the module docstring). K = 1 in both."""
@@ -109,19 +191,24 @@ def mc_gains(kR, kW, vehicle, mode: str = "rates") -> tuple:
     kR, kW = np.asarray(kR, dtype=np.float64).reshape(3), np.asarray(kW, dtype=np.float64).reshape(3)
     if not (np.all(np.isfinite(kR)) and np.all(np.isfinite(kW)) and np.all(kW > 0) and np.all(kR >= 0)):
         raise ValueError(f"gains must be finite with k_R >= 0 and k_Ω > 0, got k_R={kR.tolist()} k_Ω={kW.tolist()}")
+    kRp, kWp, _ = mc_gain_bounds(vehicle, mode).project(kR, kW)  # in PX4's ranges by construction
+    wanted, out = _mc_raw(kR, kW, vehicle, mode), _mc_raw(kRp, kWp, vehicle, mode)
+    clamped = []
+    for name, v in out.items():
+        out[name] = px4.PARAMS[name].clamp(v)  # round-off only: the projection put v in range
+        if not math.isclose(out[name], wanted[name], rel_tol=1e-9, abs_tol=1e-12):
+            clamped.append(f"{name} {wanted[name]:.4g} -> {out[name]:.4g}")
+    return out, clamped
+
+
+def _mc_raw(kR, kW, vehicle, mode: str) -> dict:
     raw = dict(zip(RATE_P, kW / torque_scale(vehicle)))
     raw.update(dict.fromkeys(RATE_K, 1.0))
     if mode == "attitude":
         raw.update(dict(zip(ATT_P, kR / kW)))
     else:
         raw.update(dict.fromkeys(RATE_I + RATE_D + RATE_FF, 0.0))
-    out, clamped = {}, []
-    for name, v in raw.items():
-        c = px4.PARAMS[name].clamp(v)
-        if not math.isclose(c, v, rel_tol=1e-9, abs_tol=1e-12):
-            clamped.append(f"{name} {v:.4g} -> {c:.4g}")
-        out[name] = c
-    return out, clamped
+    return raw
 
 
 def _f32(v: float) -> float:

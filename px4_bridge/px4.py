@@ -85,6 +85,11 @@ PARAMS = {
     "MC_YAWRATE_K": ParamSpec(1.0, 0.01, 5.0),
     "MC_RR_INT_LIM": ParamSpec(0.3, 0.0, None), "MC_PR_INT_LIM": ParamSpec(0.3, 0.0, None),
     "MC_YR_INT_LIM": ParamSpec(0.3, 0.0, None),
+    # first-order low-pass of the rate controller's yaw torque output, Hz (0: off);
+    # mc_rate_control_params.c, applied in MulticopterRateControl::Run (v1.16.0 line 223)
+    "MC_YAW_TQ_CUTOFF": ParamSpec(2.0, 0.0, 10.0),
+    # scale thrust and torque setpoints by the battery's voltage (0 off, 1 on)
+    "MC_BAT_SCALE_EN": ParamSpec(0, 0, 1, is_int=True),
     # position control (used in AUTO.LOITER / AUTO.LAND and for position setpoints)
     "MPC_XY_P": ParamSpec(0.95, 0.0, 2.0), "MPC_Z_P": ParamSpec(1.0, 0.1, 1.5),
     "MPC_XY_VEL_P_ACC": ParamSpec(1.8, 1.2, 5.0), "MPC_Z_VEL_P_ACC": ParamSpec(4.0, 2.0, 15.0),

@@ -158,3 +158,49 @@ def test_odometry_body_frame_velocity_is_rotated_to_ned():
     assert np.allclose(s.v, [0.0, 1.0, 0.0]) and s.t_vehicle == 1.0 and s.t_rx == 5.0
     msg.child_frame_id = 1  # MAV_FRAME_LOCAL_NED (PX4 v1.14+): as is
     assert np.allclose(from_odometry(msg, 5.0).v, [1.0, 0.0, 0.0])
+
+
+def test_keep_wanted_drops_unused_types_on_their_header():
+    from pymavlink.dialects.v20 import common as mav
+    from px4_bridge.link import WANTED, keep_wanted
+    from px4_bridge.peer.telemetry import raw_frame
+
+    enc = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+    hb = enc.heartbeat_encode(2, 12, 0, 0, 4).pack(enc)
+    att = enc.attitude_encode(1, 0.1, 0.2, 0.3, 0, 0, 0).pack(enc)
+    odo = enc.odometry_encode(1, 1, 1, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0, [0.0] * 21, [0.0] * 21, 0, 0, 0).pack(enc)
+    unknown = raw_frame("CURRENT_MODE", 7, 1, 1)  # a type pymavlink does not know
+    skipped = {}
+    out = keep_wanted(hb + att + unknown + odo, WANTED, skipped)
+    assert out == hb + odo and skipped == {30: 1, 436: 1}
+    assert keep_wanted(hb + odo) is not None and keep_wanted(hb + odo) == hb + odo
+    # garbage or a truncated packet: passed on from there, for pymavlink to deal with
+    assert keep_wanted(att + b"\x01\x02garbage") == b"\x01\x02garbage"
+    assert keep_wanted(att + hb[:7]) == hb[:7]
+    dec = mav.MAVLink(None)
+    assert [m.get_type() for m in dec.parse_buffer(out)] == ["HEARTBEAT", "ODOMETRY"]
+    # MAVLink 1 framing too
+    enc1 = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+    enc1.WIRE_PROTOCOL_VERSION = "1.0"
+    hb1 = enc1.heartbeat_encode(2, 12, 0, 0, 4).pack(enc1, force_mavlink1=True)
+    att1 = enc1.attitude_encode(1, 0.1, 0.2, 0.3, 0, 0, 0).pack(enc1, force_mavlink1=True)
+    assert hb1[0] == 0xFE and keep_wanted(att1 + hb1) == hb1
+
+
+def test_peer_sends_px4s_volume_and_the_link_decodes_only_what_it_uses(peer_and_link):
+    """~29 types, ~520 messages/s (PX4 v1.16 SITL's offboard link with ODOMETRY at 100 Hz and
+    the truth at 50 Hz); the composition is checked as ratios, which do not depend on how fast
+    a loaded machine lets the peer run."""
+    peer, link = peer_and_link
+    link.set_message_interval("ODOMETRY", 100.0)
+    link.set_message_interval("HIL_STATE_QUATERNION", 50.0)
+    rates = link.message_rates(1.5)
+    assert sum(1 for v in peer.rates.values() if v > 0) == 28  # + STATUSTEXT, COMMAND_ACK, PARAM_VALUE
+    assert len(rates) >= 20, sorted(rates)  # the 0.3-0.5 Hz ones may fall outside a 1.5 s window
+    total = sum(rates.values())
+    assert total / rates["ATTITUDE"] == pytest.approx(518 / 100, rel=0.2), rates
+    assert rates["HIGHRES_IMU"] == pytest.approx(rates["ATTITUDE"] / 2, rel=0.25)
+    with link._cv:
+        decoded = set(link._last)
+    assert {"HEARTBEAT", "ODOMETRY", "HIL_STATE_QUATERNION"} <= decoded
+    assert not decoded & {"ATTITUDE", "HIGHRES_IMU", "GLOBAL_POSITION_INT", "VFR_HUD"}  # counted, not decoded

@@ -150,6 +150,32 @@ def test_ctrl_c_lands_and_restores(pair, monkeypatch):
     backend.link = None
 
 
+def test_rates_mode_owns_the_yaw_torque_filter_and_gives_it_back(pair, tmp_path, caplog):
+    """In rates mode the bridge switches PX4's yaw-torque low-pass off (MC_YAW_TQ_CUTOFF 2 -> 0,
+    MC_BAT_SCALE_EN held at 0), its original on disk first, says so in the log, and restores it."""
+    import logging
+    from px4_bridge.params import read_originals
+    peer, link = pair
+    assert peer.params["MC_YAW_TQ_CUTOFF"] == 2.0
+    path = tmp_path / "o.json"
+    params = ParamClient(link, rate_hz=100.0, originals=str(path))
+    cfg = OffboardConfig(mode="rates")
+    loop = OffboardLoop(link, _artefact(), cfg, params)
+    with caplog.at_level(logging.INFO, logger="px4_bridge"):
+        values, clamped = loop.apply_gains(torch.tensor(DEFAULT_GAINS))
+    assert values["MC_YAW_TQ_CUTOFF"] == 0.0 and peer.params["MC_YAW_TQ_CUTOFF"] == 0.0
+    assert peer.params["MC_BAT_SCALE_EN"] == 0.0 and "MC_BAT_SCALE_EN" not in peer.param_sets  # held: not sent
+    assert read_originals(str(path))["params"]["MC_YAW_TQ_CUTOFF"] == 2.0
+    assert "MC_YAW_TQ_CUTOFF = 0" in caplog.text and "k_Ω,z 0.5 outside" in caplog.text
+    assert clamped == ["MC_YAWRATE_P 1.25 -> 0.6"] and peer.params["MC_YAWRATE_P"] == pytest.approx(0.6)
+    session = OffboardSession(link, cfg, SIH_QUADX, params)
+    assert session.restore_params() and peer.params["MC_YAW_TQ_CUTOFF"] == 2.0 and not path.exists()
+    # attitude mode leaves PX4's filter as it is (PX4 closes the yaw loop itself there)
+    loop = OffboardLoop(link, _artefact(), OffboardConfig(mode="attitude"), params)
+    assert "MC_YAW_TQ_CUTOFF" not in loop.apply_gains(torch.tensor(DEFAULT_GAINS))[0]
+    params.restore()
+
+
 def test_hydra_backend_config_takes_the_url_from_the_px4_block():
     from hydra import compose, initialize_config_dir
     from hydra.utils import instantiate
@@ -201,6 +227,7 @@ def test_closed_loop_circle_through_px4_backend(tmp_path):
             link = backend.link
             assert not link.armed and link.mode_name == "AUTO.LAND"
             assert ParamClient(link).get("MC_ROLLRATE_P") == pytest.approx(0.15)  # restored
+            assert ParamClient(link).get("MC_YAW_TQ_CUTOFF") == pytest.approx(2.0)  # PX4's yaw filter is back
         finally:
             backend.close()
             alive = proc.poll() is None
@@ -217,6 +244,7 @@ def test_closed_loop_circle_through_px4_backend(tmp_path):
         pytest.fail(f"the machine did not keep the companion loop's schedule at any time scale: {tries}")
     assert log.status == ["ok"] and not bool(log.crashed[0]) and info["aborted"] is None, tries
     assert info["truth_source"] == "hil_state_quaternion"
+    assert info["mc_params"]["MC_YAW_TQ_CUTOFF"] == 0.0  # flown without PX4's yaw torque filter
     rmse_truth, rmse_est = info["rmse_truth"][0], info["rmse_est"][0]
     timing = (info["overruns"], info["ticks"], info["tick_late_ms"], tries)
     assert rmse_truth < 0.35 and rmse_est < 0.4, (rmse_truth, rmse_est, timing)

@@ -13,8 +13,8 @@ from metatune_torch.vehicles import SIH_QUADX, X500
 from px4_bridge import px4
 from px4_bridge.convert import R_to_quat
 from px4_bridge.link import MavLink
-from px4_bridge.params import (GainStreamer, ParamClient, ParamError, mc_gains, normalised_to_thrust,
-                               thrust_to_normalised, torque_scale)
+from px4_bridge.params import (GainStreamer, ParamClient, ParamError, mc_gain_bounds, mc_gains, mode_params,
+                               normalised_to_thrust, thrust_to_normalised, torque_scale)
 from px4_bridge.setpoints import rates_setpoint
 from px4_bridge.peer import Px4Peer
 from px4_bridge.peer.control import AttitudeControl, RateControl
@@ -167,6 +167,7 @@ def test_mapped_px4_cascade_reproduces_the_geometric_torque():
     params = {k: float(s.default) for k, s in px4.PARAMS.items()}
     params.update(values)
     params.update(dict.fromkeys(("MC_ROLLRATE_D", "MC_PITCHRATE_D", "MC_YAWRATE_D"), 0.0))
+    params["MC_YAW_TQ_CUTOFF"] = 0.0  # one step: the yaw torque filter's lag is tested on its own below
     att, rate = AttitudeControl(params), RateControl(params)
     phi = np.array([0.01, -0.02, 0.015])  # R = R_d exp(phi^): e_R = phi to first order
     K = np.array([[0, -phi[2], phi[1]], [phi[2], 0, -phi[0]], [-phi[1], phi[0], 0]])
@@ -205,3 +206,55 @@ def test_torque_equivalent_rates_reproduce_the_torque():
     rates, thrust = rates_setpoint(u, W_hat, S * P, SIH_QUADX)
     assert S * P * (rates - W_hat) == pytest.approx(u[0, 1:].numpy())  # PX4's rate P at Ω = Ω̂
     assert thrust == pytest.approx(9.0 / 20.0)
+
+
+def test_peer_low_passes_the_yaw_torque_like_px4():
+    """PX4 v1.16 (MulticopterRateControl::Run) filters the rate controller's yaw torque with
+    a first-order AlphaFilter at MC_YAW_TQ_CUTOFF (2 Hz by default); 0 switches it off. Roll
+    and pitch are not filtered."""
+    dt = 0.004
+    params = {k: float(s.default) for k, s in px4.PARAMS.items()}
+    params.update(dict.fromkeys(("MC_ROLLRATE_I", "MC_PITCHRATE_I", "MC_YAWRATE_I", "MC_ROLLRATE_D",
+                                 "MC_PITCHRATE_D", "MC_YAWRATE_D"), 0.0))
+    assert params["MC_YAW_TQ_CUTOFF"] == 2.0
+    e = np.array([0.5, -0.5, 1.0])  # a step of rate error at rest
+    P = np.array([params["MC_ROLLRATE_P"], params["MC_PITCHRATE_P"], params["MC_YAWRATE_P"]])
+    rc = RateControl(params)
+    tau = [rc.update(np.zeros(3), e, dt, landed=False) for _ in range(250)]  # 1 s
+    T = 1.0 / (2 * math.pi * 2.0)
+    alpha = dt / (T + dt)
+    assert tau[0][:2] == pytest.approx(P[:2] * e[:2])             # roll, pitch: unfiltered
+    assert tau[0][2] == pytest.approx(alpha * P[2] * e[2])         # yaw: one filter step
+    k = int(round(T / dt))                                          # one time constant: 1 − 1/e
+    assert tau[k - 1][2] == pytest.approx((1 - (1 - alpha) ** k) * P[2] * e[2])
+    assert 0.6 < tau[k - 1][2] / (P[2] * e[2]) < 0.66
+    assert tau[-1][2] == pytest.approx(P[2] * e[2], rel=1e-5)
+    params["MC_YAW_TQ_CUTOFF"] = 0.0
+    rc = RateControl(params)
+    assert rc.update(np.zeros(3), e, dt, landed=False) == pytest.approx(P * e)   # off: no lag
+
+
+def test_gain_bounds_keep_every_mc_value_in_px4s_range():
+    S = torque_scale(SIH_QUADX)
+    b = mc_gain_bounds(SIH_QUADX, "rates")
+    assert b.kW_lo == pytest.approx(S * [0.01, 0.01, 0.0]) and b.kW_hi == pytest.approx(S * [0.5, 0.6, 0.6])
+    assert b.kW_hi[2] == pytest.approx(0.24) and np.isinf(b.kR_hi([1, 1, 1])).all()
+    ba = mc_gain_bounds(SIH_QUADX, "attitude")
+    assert ba.kR_hi([0.5, 0.5, 0.2]) == pytest.approx([6.0, 6.0, 1.0])
+    g = np.random.default_rng(0)
+    for mode, bounds in (("rates", b), ("attitude", ba)):
+        for _ in range(200):
+            kR, kW = g.uniform(0.0, 15.0, 3), g.uniform(0.01, 3.0, 3)
+            values, clamped = mc_gains(kR, kW, SIH_QUADX, mode)
+            for name, v in values.items():
+                spec = px4.PARAMS[name]
+                assert (spec.lo is None or v >= spec.lo) and (spec.hi is None or v <= spec.hi), (name, v)
+            inside = np.all(kW >= bounds.kW_lo) and np.all(kW <= bounds.kW_hi) and np.all(kR <= bounds.kR_hi(kW))
+            assert inside == (not clamped), (kR, kW, clamped)
+    # the defaults' yaw damping is beyond MC_YAWRATE_P's range: asked 1.25, PX4 gets its max 0.6
+    gd = np.asarray(DEFAULT_GAINS)
+    _, clamped = mc_gains(gd[6:9], gd[9:12], SIH_QUADX, "rates")
+    assert clamped == ["MC_YAWRATE_P 1.25 -> 0.6"]
+    kR, kW, notes = b.project(gd[6:9], gd[9:12])
+    assert kW[2] == pytest.approx(0.24) and notes == ["k_Ω,z 0.5 outside [0, 0.24] -> 0.24"]
+    assert mode_params("rates") == {"MC_YAW_TQ_CUTOFF": 0.0, "MC_BAT_SCALE_EN": 0.0} and mode_params("attitude") == {}

@@ -8,7 +8,14 @@ These follow PX4 v1.16's structure closely enough that gains mean the same thing
   ``Ω_sp = P ∘ 2 Im(q⁻¹ q_d)`` plus the yaw-rate feed-forward, clamped to ``MC_*RATE_MAX``.
 * :class:`RateControl` — ``RateControl.cpp``: ``τ_n = K (P e + I − D Ω̇) + FF Ω_sp`` in
   normalised torque units, integrator frozen while landed, limited by ``MC_*_INT_LIM``
-  and faded out for rate errors near 400°/s.
+  and faded out for rate errors near 400°/s; then, as ``MulticopterRateControl.cpp``
+  (v1.16.0, ``Run()``, line 223: ``torque_setpoint(2) = _output_lpf_yaw.update(torque_setpoint(2), dt)``,
+  the cutoff set from ``MC_YAW_TQ_CUTOFF`` in ``parameters_updated()``, line 99), the yaw
+  torque passes PX4's first-order low-pass ``AlphaFilter``: time constant
+  ``T = 1 / (2π MC_YAW_TQ_CUTOFF)`` (0 Hz: ``T = 0``, no filter), per step
+  ``α = dt / (T + dt)``, ``y += α (τ_z − y)``. PX4 applies it in every mode that runs the rate
+  controller, OFFBOARD body-rate setpoints included, so with the default 2 Hz a companion
+  that closes the yaw loop through rate setpoints sees an extra 80 ms lag on yaw.
 * :class:`PositionControl` — ``PositionControl.cpp`` reduced to what AUTO.LOITER,
   AUTO.LAND and position setpoints need: P on position, PID on velocity, acceleration ->
   thrust vector with ``MPC_THR_HOVER`` and the tilt limit ``MPC_TILTMAX_AIR``.
@@ -113,6 +120,15 @@ class RateControl:
     def reset(self):
         self.integral = np.zeros(3)
         self._W_prev, self._dW = None, np.zeros(3)
+        self.yaw_lpf = 0.0  # the yaw torque filter's state (PX4's AlphaFilter; 0 at arming here)
+
+    def yaw_filter(self, tau_z: float, dt: float) -> float:
+        """PX4's ``_output_lpf_yaw.update(τ_z, dt)`` with cutoff ``MC_YAW_TQ_CUTOFF`` (Hz)."""
+        fc = self.p.get("MC_YAW_TQ_CUTOFF", 0.0)
+        T = 1.0 / (2 * math.pi * fc) if fc > 1.1920929e-07 else 0.0  # FLT_EPSILON, as AlphaFilter
+        alpha = dt / (T + dt) if T + dt > 1.1920929e-07 else 0.0
+        self.yaw_lpf = self.yaw_lpf + alpha * (tau_z - self.yaw_lpf)
+        return self.yaw_lpf
 
     def _gains(self, kind):
         return np.array([self.p[f"MC_{a}RATE_{kind}"] for a in self.AXES], dtype=np.float64)
@@ -130,6 +146,7 @@ class RateControl:
             i_factor = np.maximum(0.0, 1.0 - (e / math.radians(400.0)) ** 2)
             lim = np.array([self.p[n] for n in self.INT_LIM], dtype=np.float64)
             self.integral = np.clip(self.integral + i_factor * K * self._gains("I") * e * dt, -lim, lim)
+        torque[2] = self.yaw_filter(float(torque[2]), dt)
         return torque
 
 

@@ -98,6 +98,15 @@ class PeerEndpoint:
         self._n += 1
         heapq.heappush(self._out, (now + self._lag(), self._n, buf))
 
+    def send_raw(self, frame: bytes, msg_type: str, now: float):
+        """Queue an already framed packet (a type pymavlink cannot encode) of ``msg_type``."""
+        self.enc.seq = (self.enc.seq + 1) % 256
+        if self.mute_downlink or self._lost("out", msg_type):
+            self.stats["dropped_out"] += 1
+            return
+        self._n += 1
+        heapq.heappush(self._out, (now + self._lag(), self._n, frame))
+
     def poll(self, now: float) -> list:
         """Read every waiting datagram, apply the faults, return the messages now due."""
         while True:

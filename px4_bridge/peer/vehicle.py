@@ -18,8 +18,12 @@ It speaks the subset of DESIGN.md §8 over real UDP on 127.0.0.1 only (``link.py
 * telemetry at PX4's default rates (ATTITUDE 100 Hz, ATTITUDE_QUATERNION 50 Hz,
   LOCAL_POSITION_NED and ODOMETRY 30 Hz, EXTENDED_SYS_STATE 5 Hz, ATTITUDE_TARGET 10 Hz,
   HEARTBEAT 1 Hz), each changeable with SET_MESSAGE_INTERVAL (ODOMETRY at most 125 Hz: the
-  EKF's 8 ms output period); HIL_STATE_QUATERNION (ground truth) and GPS_GLOBAL_ORIGIN
-  on request.
+  EKF's 8 ms output period); HIL_STATE_QUATERNION (ground truth) on request; and, unless
+  ``px4_streams=False``, the other ~19 streams PX4's onboard-mode link sends by default
+  (GPS_GLOBAL_ORIGIN 1 Hz among them), zero-filled, so the companion gets PX4's ~520
+  messages/s of ~29 types (``telemetry.PX4_STREAMS``);
+* PX4's yaw-torque low-pass (``MC_YAW_TQ_CUTOFF``, 2 Hz by default) on the rate
+  controller's output (``control.RateControl``), in every mode;
 
 Messages are built in ``telemetry.py``. The vehicle: ``plant.GroundedPlant`` (the
 evaluation plant on a flat ground) flown by
@@ -51,7 +55,7 @@ from ..params import normalised_to_thrust, torque_scale
 from .control import AttitudeControl, PositionControl, RateControl
 from .link import PeerEndpoint, mavlink as M
 from .plant import GroundedPlant
-from .telemetry import DEFAULT_RATES, MAX_RATES, MSG_NAMES, emit
+from .telemetry import MAX_RATES, MSG_NAMES, default_rates, emit
 
 log = logging.getLogger(__name__)
 
@@ -67,7 +71,7 @@ class Px4Peer:
                  jitter: float = 0.0, seed: int = 0, boot_delay: float = 0.0, start_position=(0.0, 0.0, 0.0),
                  start_yaw: float = 0.0, home=SIH_HOME, est_noise=(0.01, 0.002, 0.005, 0.01), est_bias=(0.0, 0.0, 0.0),
                  gyro_noise: float = 0.003, params: Optional[dict] = None, plant_params=None,
-                 duration: Optional[float] = None):
+                 duration: Optional[float] = None, px4_streams: bool = True):
         if not 20.0 <= rate_hz <= 2000.0:
             raise ValueError(f"rate_hz must be in [20, 2000] Hz, got {rate_hz}")
         if start_position[2] != 0.0:
@@ -76,6 +80,7 @@ class Px4Peer:
         self.vehicle, self.dt, self.clock = vehicle, 1.0 / rate_hz, Clock(time_scale)
         self.faults = dict(loss=loss, delay=delay, jitter=jitter, seed=seed)
         self.boot_delay, self.duration = boot_delay, duration
+        self.px4_streams = bool(px4_streams)
         self.start_position, self.start_yaw = np.asarray(start_position, dtype=np.float64), float(start_yaw)
         self.home = LocalProjection(*home)
         self.est_noise = np.repeat(np.asarray(est_noise[:3], dtype=np.float64), 3)
@@ -110,7 +115,8 @@ class Px4Peer:
         self.type_masks = {}     # SET_ATTITUDE_TARGET type_mask -> messages received
         self.param_sets = {}     # parameter name -> PARAM_SETs received
         self.telemetry_enabled = True
-        self.rates = dict(DEFAULT_RATES)
+        self.rates = default_rates(self.px4_streams)
+        self.defaults = dict(self.rates)
         self._next = {k: 0.0 for k in self.rates}
         self._param_queue = []
         self.est = None
@@ -249,7 +255,7 @@ class Px4Peer:
             if name is None:
                 return M.MAV_RESULT_FAILED
             iv = p[1]
-            rate = 0.0 if iv < 0 else (DEFAULT_RATES[name] if iv == 0 else 1e6 / iv)
+            rate = 0.0 if iv < 0 else (self.defaults.get(name, 0.0) if iv == 0 else 1e6 / iv)
             self.rates[name] = min(rate, MAX_RATES.get(name, math.inf), 1.0 / self.dt)
             self._next[name] = t
             return M.MAV_RESULT_ACCEPTED

@@ -1,0 +1,161 @@
+"""Per-tick cost of the companion loop the PX4 bridge runs (issue 16).
+
+Prints median / p90 / p99 milliseconds per tick of
+
+* ``OnlineController.step`` (ESO + controller + gains) for a fixed-gain artefact and a
+  policy artefact (the policy re-evaluated every ``period_steps`` ticks, as flown);
+* the whole ``OffboardLoop._tick`` (estimate extrapolation, the step, the divergence checks,
+  the setpoint conversion and the SET_ATTITUDE_TARGET encoding) against a stand-in link,
+  as ``tests/test_bridge_coasting.py`` drives it, in rates mode;
+
+each with the torch modules (``engine=torch``) and the float64 numpy path
+(``engine=numpy``, ``metatune_torch.online_fast``), on a 4 m/s circle flown on the
+evaluation plant (the plant's step is not timed). Then the cost of decoding one second of
+PX4 v1.16's offboard-link telemetry (``px4_bridge.peer.telemetry.PX4_STREAMS``: ~29 types,
+~520 messages/s) in pymavlink, everything vs only what the bridge uses
+(``link.WANTED``, the link's pre-parse filter).
+
+    python benchmarks/bridge_tick.py [--ticks 2000] [--engines torch,numpy]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from metatune_torch import layout as L  # noqa: E402
+from metatune_torch.artefact import Artefact  # noqa: E402
+from metatune_torch.closed_loop import ClosedLoop, loop_settings  # noqa: E402
+from metatune_torch.disturbances import WindProfile  # noqa: E402
+from metatune_torch.evaluation.plant import EvalPlant, PlantParams  # noqa: E402
+from metatune_torch.gains import DEFAULT_GAINS  # noqa: E402
+from metatune_torch.online import OnlineController  # noqa: E402
+from metatune_torch.policy import GainPolicy  # noqa: E402
+from metatune_torch.tasks import make_tasks  # noqa: E402
+from metatune_torch.vehicles import SIH_QUADX  # noqa: E402
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mav  # noqa: E402
+
+from px4_bridge import leadin  # noqa: E402
+from px4_bridge.offboard import OffboardConfig, OffboardLoop  # noqa: E402
+from px4_bridge.telemetry import StateSample  # noqa: E402
+
+DT = 0.005
+
+
+class _Link:
+    """What ``OffboardLoop._tick`` reads from a ``MavLink``; sends are encoded (pymavlink
+    pack, as ``MavLink.send`` does) and dropped."""
+
+    mode_name, armed, truth = "OFFBOARD", True, None
+
+    def __init__(self):
+        self.estimate, self.sent = None, 0
+        self.mav = mav.MAVLink(None, srcSystem=255, srcComponent=190)
+
+    def heartbeat_age(self):
+        return 0.0
+
+    def send_attitude_target(self, type_mask, q=(1.0, 0.0, 0.0, 0.0), rates=(0.0, 0.0, 0.0), thrust=0.0):
+        self.mav.set_attitude_target_encode(0, 1, 1, int(type_mask), [float(c) for c in q], float(rates[0]),
+                                            float(rates[1]), float(rates[2]), float(thrust)).pack(self.mav)
+        self.sent += 1
+
+
+def artefacts():
+    settings = loop_settings(ClosedLoop.default(SIH_QUADX, DT))  # as trained now: ESO saturation, limits
+    fixed = Artefact(mode="adj_fixed", vehicle=SIH_QUADX, dt=DT, gains=torch.tensor(DEFAULT_GAINS), loop=settings)
+    torch.manual_seed(0)
+    policy = Artefact(mode="metatune", vehicle=SIH_QUADX, dt=DT, policy=GainPolicy().double(),
+                      loop=dict(settings, rate_limit=0.05))
+    return {"fixed": fixed, "policy": policy}
+
+
+def fly(art, engine: str, n: int, whole_tick: bool):
+    """Per-tick seconds of ``ctl.step`` (or of ``loop._tick``) over an ``n``-tick circle."""
+    tasks = make_tasks(["circle_2d"], [4.0], [WindProfile()], n, dt=DT)
+    plant = EvalPlant(SIH_QUADX, PlantParams(physics_dt=DT, latency=0.0), 1)
+    plant.reset(tasks.x0[:, :L.X_BODY_DIM])
+    link = _Link()
+    loop = OffboardLoop(link, art, OffboardConfig(), params=None)
+    loop.rate_gain = np.full(3, 0.4)
+    chunk = leadin.Chunk(tasks.ref[0], tasks.task_features[0], None, "circle")
+    ctl = OnlineController(art, 1, engine=engine)
+    zero = torch.zeros(1, 6, dtype=torch.float64)
+    out = np.empty(n)
+    for k in range(n):
+        t = k * DT
+        x = plant.state[0].numpy()
+        link.estimate = StateSample(t, t, x[0:3].copy(), x[3:6].copy(), x[6:15].reshape(3, 3).copy(),
+                                    x[15:18].copy(), "bench")
+        if whole_tick:
+            t0 = time.perf_counter()
+            loop._tick(ctl, chunk, k, t, t, None)
+            out[k] = time.perf_counter() - t0
+        else:
+            y = torch.as_tensor(link.estimate.y())[None]
+            r, f = chunk.ref[k:k + 1], chunk.task_k[k:k + 1]
+            t0 = time.perf_counter()
+            ctl.step(y, r, f)
+            out[k] = time.perf_counter() - t0
+        plant.step(ctl.u, zero, DT)
+    return out[n // 10:]  # without the warm-up
+
+
+def telemetry_decode(seconds: float = 2.0):
+    """CPU seconds per second of PX4's offboard telemetry: decoding everything, and decoding
+    only the types the bridge uses (the rest dropped on the header)."""
+    from px4_bridge.link import WANTED, keep_wanted
+    from px4_bridge.peer.telemetry import sample_stream
+
+    bufs = sample_stream(seconds)
+    n_msgs = sum(len(b) for b in bufs)  # messages (one per datagram here)
+    datagrams = [b"".join(b) for b in bufs]
+    res = {}
+    for name, filt in (("all", False), ("wanted", True)):
+        dec = mav.MAVLink(None)
+        dec.robust_parsing = True
+        t0 = time.perf_counter()
+        got = 0
+        for d in datagrams:
+            if filt:
+                d = keep_wanted(d, WANTED)
+            got += len(dec.parse_buffer(d) or ())
+        res[name] = ((time.perf_counter() - t0) / seconds, got / seconds)
+    return n_msgs / seconds, res
+
+
+def fmt(a):
+    ms = np.asarray(a) * 1e3
+    return f"median {np.median(ms):.3f}  p90 {np.percentile(ms, 90):.3f}  p99 {np.percentile(ms, 99):.3f} ms"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--ticks", type=int, default=2000)
+    ap.add_argument("--engines", default="torch,numpy")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    arts = artefacts()
+    for engine in a.engines.split(","):
+        for name, art in arts.items():
+            print(f"{engine:5s} {name:6s} OnlineController.step  {fmt(fly(art, engine, a.ticks, False))}")
+            print(f"{engine:5s} {name:6s} OffboardLoop._tick     {fmt(fly(art, engine, a.ticks, True))}")
+    try:
+        rate, res = telemetry_decode()
+    except ImportError as e:  # before the link's filter existed
+        print(f"telemetry decode: not measured ({e})")
+        return
+    for k, (cpu, got) in res.items():
+        print(f"telemetry decode ({k:6s}): {rate:.0f} msg/s in, {got:.0f} decoded/s, {cpu * 100:.1f} % of a core")
+
+
+if __name__ == "__main__":
+    main()
