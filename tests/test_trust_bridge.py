@@ -30,7 +30,7 @@ from px4_bridge.backend import PX4Backend
 from px4_bridge.link import MavLink
 from px4_bridge.offboard import (CannotKeepUp, Diverged, Interrupted, LeftOffboard, OffboardConfig, OffboardSession,
                                  TelemetryLost, status_of)
-from px4_bridge.params import OriginalsStore, ParamClient, mc_gains, read_originals
+from px4_bridge.params import OriginalsStore, ParamClient, mc_gains, mode_params, read_originals
 from px4_bridge.peer import Px4Peer
 from px4_bridge.testing import free_udp_port
 from test_px4_offboard import _stop
@@ -39,6 +39,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAST = {"COM_DISARM_LAND": 0.3, "MPC_LAND_SPEED": 1.5}
 RATES_VALUES, _ = mc_gains(np.asarray(DEFAULT_GAINS[6:9]), np.asarray(DEFAULT_GAINS[9:12]), SIH_QUADX, "rates")
 CHANGED = [k for k, v in RATES_VALUES.items() if abs(v - px4.PARAMS[k].default) > 1e-9]
+# a rates-mode flight also changes the parameters the mode depends on (params.mode_params)
+FLIGHT_CHANGED = CHANGED + [k for k, v in mode_params("rates").items() if abs(v - px4.PARAMS[k].default) > 1e-9]
 
 
 def _artefact(dt=0.01):
@@ -315,8 +317,8 @@ def test_a_frozen_peer_gets_its_parameters_back_and_it_is_logged(peer_proc, tmp_
             log = backend.fly(_artefact(), _tasks(1))
         assert frozen and log.status == ["aborted:link"] and log.halt is None
         link = backend.link
-        values = {k: ParamClient(link).get(k) for k in CHANGED}
-        assert all(values[k] == pytest.approx(px4.PARAMS[k].default) for k in CHANGED), values
+        values = {k: ParamClient(link).get(k) for k in FLIGHT_CHANGED}
+        assert all(values[k] == pytest.approx(px4.PARAMS[k].default) for k in FLIGHT_CHANGED), values
         assert "parameters restored" in caplog.text and "MC_ROLLRATE_I=0.2" in caplog.text
         assert not orig.exists() and log.info["params_left_changed"] == {}
     finally:
@@ -367,7 +369,7 @@ def test_link_loss_mid_grid_writes_the_report_of_what_was_flown(tmp_path, monkey
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["halted"] == res.halted and summary["flights"][0]["rmse"] is not None
     left = read_originals(str(tmp_path / "px4_params_original.json"))["params"]  # kept for px4_bridge.restore
-    assert sorted(left) == sorted(CHANGED)
+    assert sorted(left) == sorted(FLIGHT_CHANGED) and "MC_YAW_TQ_CUTOFF" in left
     peer.stop()
 
 
