@@ -148,12 +148,15 @@ class CrashCriteria:
     max_pos_error: float = 10.0
 
     def flags(self, x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
-        """Per step flags ``(B, N+1)`` for states ``x`` (B,N+1,18) against ``ref`` (B,N,25)."""
+        """Per step flags ``(B, N+1)`` for states ``x`` (B,N+1,≥18) against ``ref`` (B,N,25).
+        Finiteness is checked on the rigid body only: a non-finite wrench, delay-line or
+        parameter entry reaches it within a step, and the full 95-wide state made this check
+        a tenth of a loss + gradient at B = 64 (issue 15's profile)."""
         import math
         cos_tilt = x[..., 14]  # R[2,2] = e3 · R e3
         pos_ref = torch.cat((ref[..., L.R_P], ref[:, -1:, L.R_P]), dim=1)
         err = (x[..., L.X_P] - pos_ref).norm(dim=-1)
-        bad = ~torch.isfinite(x).all(-1)
+        bad = ~torch.isfinite(x[..., :L.X_BODY_DIM]).all(-1)
         bad |= cos_tilt < math.cos(math.radians(self.max_tilt_deg))
         bad |= err > self.max_pos_error
         return bad

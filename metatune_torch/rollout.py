@@ -6,6 +6,7 @@ autograd through the same steps, the reference the adjoint is tested against).
 """
 from __future__ import annotations
 
+import math
 from typing import Optional, Union
 
 import torch
@@ -31,7 +32,8 @@ def validate_inputs(x0, xh0, ref, dist, noise, task_features=None):
     for name, t in (("x0", x0), ("xh0", xh0), ("ref", ref), ("dist", dist), ("noise", noise)):
         if t.dtype != ref.dtype or t.device != ref.device:
             raise ValueError(f"{name} has dtype/device {t.dtype}/{t.device}, expected {ref.dtype}/{ref.device} like ref")
-        if not bool(torch.isfinite(t).all()):
+        # min and max are finite exactly when every entry is (NaN propagates): one pass, no mask
+        if t.numel() and not all(math.isfinite(float(v)) for v in t.aminmax()):
             raise ValueError(f"{name} contains NaN or inf")
     return B, N
 

@@ -19,6 +19,8 @@ backend:
   estimate_rate_hz: 100.0         # ODOMETRY (PX4's EKF) asked for; PX4 delivers <= ~124 Hz
   truth_rate_hz: 50.0             # HIL_STATE_QUATERNION (SIH ground truth); 0 = not asked for
   telemetry_timeout: 0.25         # s without a new estimate -> AUTO.LAND
+  coast_after: 0.025              # s: an estimate older than this (PX4's timestamps) is not used,
+                                  # the ESO coasts on its model (offboard.OffboardConfig)
   heartbeat_timeout: 3.0          # s without HEARTBEAT -> AUTO.LAND
   max_pos_error: 4.0              # m from the reference -> divergence -> AUTO.LOITER, then AUTO.LAND
   max_tilt_deg: 75.0              # deg -> divergence
