@@ -20,7 +20,8 @@ and a final line::
     px4: stock=<m> ours=<m> ratio=<stock/ours> aborts=<n> late_frac=<x>
 
 stock / ours: the mean over the cells of each cell's mean RMSE against the estimate (cells
-where both have an ok flight); aborts: task flights of either method that did not end ok
+where that method has an ok flight; nan for none); ratio: the same means over the cells where
+both have one; aborts: task flights of either method that did not end ok
 (``crash`` included); late_frac: the companion loop's late ticks / ticks, mean over its flights.
 
 Run::
@@ -99,9 +100,14 @@ def _bench(args, sitl) -> int:
     tasks = cell_tasks(cells, [0], n_steps, art.dt)
     rate = args.rate if args.rate else min(100.0, 1.0 / art.dt)
     overrides = dict(_kv(x) for x in args.offboard)
-    be = PX4Backend(args.url, connect_timeout=args.connect_timeout, time_scale=time_scale, vehicle=SIH_QUADX,
-                    originals_file=args.originals_file, **{"setpoint_rate_hz": rate, **overrides})
-    stock = StockPX4(be, setpoint_rate_hz=args.setpoint_rate)
+
+    def backends():
+        be = PX4Backend(args.url, connect_timeout=args.connect_timeout, time_scale=time_scale, vehicle=SIH_QUADX,
+                        originals_file=args.originals_file, **{"setpoint_rate_hz": rate, **overrides})
+        return be, StockPX4(be, setpoint_rate_hz=args.setpoint_rate)
+
+    be, stock = backends()
+    restarts = 0
     log.info("px4_vs_stock: %s vs PX4's position controller on %s; %d cells (%s), %d repeat(s), %g s tasks, "
              "%d per flight, time scale %g%s", label, args.url, len(cells),
              ", ".join(f"{k} {v:g} m/s" for v, _, k in cells), args.repeats, args.duration, args.cells_per_flight,
@@ -136,10 +142,23 @@ def _bench(args, sitl) -> int:
                              rep + 1, m, idx, st, _r(info["rmse_est"]), _r(info["rmse_truth"]),
                              flights[-1]["late"], flights[-1]["ticks"], flights[-1]["wall_s"])
                     if fl.halt:
-                        raise RuntimeError(f"backend halted: {fl.halt}")
+                        flights[-1]["halt"] = fl.halt
+                        if sitl is None or restarts >= args.max_restarts:
+                            raise RuntimeError(f"backend halted: {fl.halt}")
+                        # PX4 went away mid-flight (on a shared machine: killed from outside; px4.log says
+                        # "PX4 Exiting..." for a signal): a fresh SITL and a fresh link, then on
+                        restarts += 1
+                        tail = sitl.log_text()[-400:].strip().splitlines()[-3:]
+                        log.error("PX4 stopped answering (%s; its log ends %s): restarting the SITL (%d/%d)",
+                                  "still running" if sitl.running else "process gone", tail, restarts,
+                                  args.max_restarts)
+                        be.close()
+                        sitl.stop()
+                        sitl.start(args.start_timeout)
+                        be, stock = backends()
     finally:
         be.close()
-    print(_report(args, cells, res, flights, label, time_scale, time.monotonic() - t0))
+    print(_report(args, cells, res, flights, label, time_scale, time.monotonic() - t0, restarts))
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"cells": cells, "results": {m: {str(c): v for c, v in r.items()} for m, r in res.items()},
@@ -164,16 +183,18 @@ def _r(xs) -> str:
     return "[" + ", ".join("nan" if not math.isfinite(x) else f"{x:.3f}" for x in xs) + "]"
 
 
-def _report(args, cells, res, flights, label, time_scale, wall) -> str:
+def _report(args, cells, res, flights, label, time_scale, wall, restarts=0) -> str:
     out = [f"\n### PX4 SITL (SIH quad-X): PX4's position controller (stock) vs the companion loop ({label})",
            f"{args.repeats} repeat(s), {args.duration:g} s tasks, time scale {time_scale:g}"
            f"{f', PX4_SIM_SPEED_FACTOR {args.speed_factor:g}' if args.speed_factor else ''}, "
            f"stock setpoints {args.setpoint_rate:g} Hz"
-           f"{'; companion ' + ', '.join(args.offboard) if args.offboard else ''}; RMSE m, mean ± std over the ok flights; {wall:.0f} s wall\n",
+           f"{'; companion ' + ', '.join(args.offboard) if args.offboard else ''}; RMSE m, mean ± std over the ok flights; {wall:.0f} s wall"
+           f"{f'; SITL restarted {restarts}x (PX4 went away)' if restarts else ''}\n",
            "| cell | stock vs est | ours vs est | ratio (est) | stock vs truth | ours vs truth | ratio (truth) "
            "| stock ok/n | ours ok/n | not ok |",
            "|---|---|---|---|---|---|---|---|---|---|"]
     means = {m: [] for m in METHODS}
+    common = []
     aborts = 0
     for c, (v, _, kind) in enumerate(cells):
         s, o = res["stock"][c], res["ours"][c]
@@ -181,9 +202,11 @@ def _report(args, cells, res, flights, label, time_scale, wall) -> str:
         st_, ot = _ms(s["truth"])[0], _ms(o["truth"])[0]
         bad = [f"{m}:{x}" for m in METHODS for x in res[m][c]["status"] if x != "ok"]
         aborts += len(bad)
+        for m, x in (("stock", se), ("ours", oe)):
+            if x is not None:
+                means[m].append(x)
         if se is not None and oe is not None:
-            means["stock"].append(se)
-            means["ours"].append(oe)
+            common.append((se, oe))
         ratio = lambda a, b: "—" if a is None or b is None or b <= 0 else f"{a / b:.2f}"  # noqa: E731
         out.append(f"| {kind} {v:g} m/s | {_fmt(s['est'])} | {_fmt(o['est'])} | {ratio(se, oe)} | {_fmt(s['truth'])} "
                    f"| {_fmt(o['truth'])} | {ratio(st_, ot)} | {s['status'].count('ok')}/{len(s['status'])} "
@@ -199,7 +222,9 @@ def _report(args, cells, res, flights, label, time_scale, wall) -> str:
     ou = statistics.fmean(means["ours"]) if means["ours"] else float("nan")
     ours_late = [f["late_frac"] for f in flights if f["method"] == "ours"]
     late = statistics.fmean(ours_late) if ours_late else float("nan")
-    ratio = so / ou if ou > 0 else float("nan")
+    # the ratio only over the cells both flew ok (nan when there are none)
+    ratio = (statistics.fmean(a for a, _ in common) / statistics.fmean(b for _, b in common)) if common \
+        else float("nan")
     out += ["", f"px4: stock={so:.3f} ours={ou:.3f} ratio={ratio:.2f} aborts={aborts} late_frac={late:.3f}"]
     return "\n".join(out)
 
@@ -232,6 +257,8 @@ def main(argv=None) -> int:
     ap.add_argument("--originals-file", default=None, help="where the MC_* originals are kept during our flights")
     ap.add_argument("--offboard", action="append", default=[], metavar="KEY=VALUE",
                     help="an OffboardConfig setting for the companion loop (repeatable), e.g. coast_after=1.0")
+    ap.add_argument("--max-restarts", type=int, default=3,
+                    help="with --px4: restart a SITL that stopped answering this many times (default 3)")
     ap.add_argument("--json", default=None, help="also write every figure to this JSON file")
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args(argv)
