@@ -66,10 +66,17 @@ class SampleAge:
     offset plus the shortest delay seen: a sample delivered later than that (a burst after a
     stall of PX4, the link or this process) is known to be old by how much later, which
     ``t_now − t_rx`` alone cannot tell. The constant part of the delay (EKF output latency)
-    is not observable from timestamps and is not counted. The window follows a slow drift
-    of the two clocks (``time_scale`` not exactly PX4's speed factor)."""
+    is not observable from timestamps and is not counted.
 
-    def __init__(self, window: float = 2.0):
+    The window is short because the two clocks drift: measured on a real PX4 SITL (SIH,
+    speed factor 1, loaded 2-core host) the vehicle clock ran 1.9 % slow, 19 ms/s, so a 2 s
+    window read every sample as up to 38 ms old and the ESO coasted on 90–95 % of the
+    ticks. With ``window`` = 0.2 s a drift of that size is at most 4 ms of apparent age,
+    while a stall (tens of ms, then a burst) still stands out against the samples before it."""
+
+    def __init__(self, window: float = 0.2):
+        if not window > 0:
+            raise ValueError(f"SampleAge.window must be > 0 s, got {window}")
         self.window = float(window)
         self._q = collections.deque()   # (t_rx, offset), offsets increasing
         self._last = None

@@ -51,6 +51,21 @@ def test_sample_age_counts_late_delivery():
     assert mv.extrapolated(0.0, 0.05, age=0.2).p[0] == pytest.approx(0.10)
 
 
+def test_sample_age_follows_a_drifting_vehicle_clock():
+    """A vehicle clock 1.9 % slow (measured on PX4 SITL SIH at speed factor 1, loaded host):
+    a fresh sample must not look old, or the ESO would coast on every tick."""
+    age = SampleAge()
+    worst = 0.0
+    for i in range(500):                       # 5 s of ODOMETRY at 100 Hz
+        t_rx = 0.01 * i + 0.008
+        s = _sample(0.01 * i * (1 - 0.019), t_rx)
+        age.update(s)
+        worst = max(worst, age.age(s, t_rx))
+    assert worst < 0.005 < OffboardConfig().coast_after, worst
+    with pytest.raises(ValueError, match="window"):
+        SampleAge(window=0.0)
+
+
 class _Link:
     """What ``OffboardLoop._tick`` reads from a ``MavLink``, scripted."""
 
