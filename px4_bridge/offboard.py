@@ -382,13 +382,7 @@ class OffboardLoop:
 
     def _tick(self, ctl, chunk, k, now, t_tick, record):
         link, cfg = self.link, self.cfg
-        est = link.estimate
-        if est is None or now - est.t_rx > cfg.telemetry_timeout:
-            raise _abort(TelemetryLost, f"no estimate for {cfg.telemetry_timeout} s", cfg.on_telemetry_loss)
-        if link.heartbeat_age() > cfg.heartbeat_timeout:
-            raise _abort(TelemetryLost, f"no HEARTBEAT for {cfg.heartbeat_timeout} s", cfg.on_telemetry_loss)
-        if link.mode_name != "OFFBOARD" or not link.armed:
-            raise _abort(LeftOffboard, f"PX4 is in {link.mode_name} ({'armed' if link.armed else 'disarmed'})", None)
+        est = check_link(link, cfg, now)
         self.stale += est.t_rx == self._last_est_t
         self._last_est_t = est.t_rx
         self._age.update(est)
@@ -435,6 +429,20 @@ class OffboardLoop:
             record["att_est"].append(s.R.reshape(9))
             record["gains"].append(gains[0].numpy().copy())
             record["u"].append(u[0].numpy().copy())
+
+
+def check_link(link: MavLink, cfg: OffboardConfig, now: float):
+    """The per-tick safety checks of any OFFBOARD loop (this one, ``stock.StockPX4``'s):
+    a fresh estimate, a HEARTBEAT, PX4 still armed in OFFBOARD; returns the estimate or
+    raises the abort that stands for what failed."""
+    est = link.estimate
+    if est is None or now - est.t_rx > cfg.telemetry_timeout:
+        raise _abort(TelemetryLost, f"no estimate for {cfg.telemetry_timeout} s", cfg.on_telemetry_loss)
+    if link.heartbeat_age() > cfg.heartbeat_timeout:
+        raise _abort(TelemetryLost, f"no HEARTBEAT for {cfg.heartbeat_timeout} s", cfg.on_telemetry_loss)
+    if link.mode_name != "OFFBOARD" or not link.armed:
+        raise _abort(LeftOffboard, f"PX4 is in {link.mode_name} ({'armed' if link.armed else 'disarmed'})", None)
+    return est
 
 
 def _abort(cls, reason: str, action: Optional[str]):

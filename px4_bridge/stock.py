@@ -39,8 +39,8 @@ from metatune_torch.tasks import TaskBatch
 
 from .backend import PX4Backend
 from .link import CommandFailed, LinkError
-from .offboard import (Aborted, CannotKeepUp, CommandsLost, Diverged, Interrupted, LeftOffboard, OffboardSession,
-                       TelemetryLost, new_record, status_of)
+from .offboard import (Aborted, CannotKeepUp, CommandsLost, Diverged, Interrupted, OffboardSession, check_link,
+                       new_record, status_of)
 from .telemetry import SampleAge
 
 log = logging.getLogger(__name__)
@@ -204,14 +204,7 @@ class StockPX4:
                                                    f"{window.maxlen} ticks late by more than {dt * 1e3:.0f} ms",
                                      cfg.on_divergence)
                 t_tick, t_next = t_next, t_next + dt
-                est = link.estimate
-                if est is None or now - est.t_rx > cfg.telemetry_timeout:
-                    raise _abort(TelemetryLost, f"no estimate for {cfg.telemetry_timeout} s", cfg.on_telemetry_loss)
-                if link.heartbeat_age() > cfg.heartbeat_timeout:
-                    raise _abort(TelemetryLost, f"no HEARTBEAT for {cfg.heartbeat_timeout} s", cfg.on_telemetry_loss)
-                if link.mode_name != "OFFBOARD" or not link.armed:
-                    raise _abort(LeftOffboard, f"PX4 is in {link.mode_name} "
-                                               f"({'armed' if link.armed else 'disarmed'})", None)
+                est = check_link(link, cfg, now)
                 r = chunk.ref[k].numpy()
                 if k % send_every == 0:
                     link.send_position_target(r[L.R_P], r[L.R_V], r[L.R_A], yaw=float(r[L.R_YAW][0]),
