@@ -54,9 +54,9 @@ from metatune_torch.vehicles import get_vehicle
 from . import leadin
 from .clock import Clock
 from .convert import yaw_from_R
-from .link import DEFAULT_URL, CommandFailed, LinkError, MavLink
-from .offboard import (Aborted, CommandsLost, Interrupted, LeftOffboard, OffboardConfig, OffboardLoop,
-                       OffboardSession, ParamsRefused, handover, new_record, status_of)
+from .link import DEFAULT_URL, LinkError, MavLink
+from .offboard import (Interrupted, LeftOffboard, OffboardConfig, OffboardLoop, OffboardSession, ParamsRefused,
+                       abort_for, flight_statuses, handover, make_abort, new_record)
 from .params import OriginalsStore, ParamClient, ParamError
 
 log = logging.getLogger(__name__)
@@ -202,34 +202,26 @@ class PX4Backend:
             try:
                 values, clamped = loop.apply_gains(self._first_gains(aux, est, tasks))
             except ParamError as e:
-                raise _as(ParamsRefused, f"PX4 did not take the gains: {e}") from None
+                raise make_abort(ParamsRefused, f"PX4 did not take the gains: {e}") from None
             plan = self._plan(tasks, est)
             session.enter()
             loop.start_gain_streaming()
             self._fly_all(loop, aux, artefact, tasks, recs, plan)
-        except Aborted as e:
-            aborted = e
-        except CommandFailed as e:
-            aborted = _as(CommandsLost, f"PX4 refused a command: {e}", cfg.on_interrupt if session.active else None)
-            aborted.status = "aborted:refused"
-        except LinkError as e:
-            aborted = _as(CommandsLost, f"link: {e}", cfg.on_telemetry_loss if session.active else None)
-        except KeyboardInterrupt:
-            interrupted = True
-            aborted = _as(Interrupted, "interrupted by the operator (Ctrl-C)", cfg.on_interrupt if session.active
-                          else None)
-        except BaseException as e:  # a bug: never leave the vehicle in OFFBOARD, give the parameters back
-            loop.stop_gain_streaming()
-            if session.active:
-                session.leave(cfg.on_interrupt, f"{type(e).__name__}: {e}")
-            self.restore_params(wait=False)
-            raise
+        except BaseException as e:
+            aborted = abort_for(e, cfg, session.active)
+            if aborted is None:  # a bug: never leave the vehicle in OFFBOARD, give the parameters back
+                loop.stop_gain_streaming()
+                if session.active:
+                    session.leave(cfg.on_interrupt, f"{type(e).__name__}: {e}")
+                self.restore_params(wait=False)
+                raise
+            interrupted = isinstance(e, KeyboardInterrupt)
         finally:
             loop.stop_gain_streaming()
         if aborted is not None:
             reason = str(aborted)
             log.error("px4: flight aborted (%s): %s", aborted.status, aborted)
-        status = self._statuses(aborted)
+        status = flight_statuses(self._done, aborted)
         halt = self._finish(session, aborted)
         self.restore_params(wait=halt is None)
         info = {"backend": self.name, "url": self.url, "mode": cfg.mode, "type_mask": loop.type_mask,
@@ -245,20 +237,6 @@ class PX4Backend:
         out = self._log(tasks, recs, truth, info, status, halt)
         if interrupted:
             raise FlightInterrupted(out)
-        return out
-
-    def _statuses(self, aborted) -> list:
-        """Per task: ok if flown to its end; the abort's status for the first task not done;
-        aborted:not_flown for the later ones."""
-        out, first = [], True
-        for done in self._done:
-            if done:
-                out.append("ok")
-            elif aborted is not None and first:
-                out.append(status_of(aborted))
-                first = False
-            else:
-                out.append("aborted:not_flown")
         return out
 
     # -- pieces ----------------------------------------------------------------------------------
@@ -451,9 +429,3 @@ def _stats(xs) -> dict:
         return {}
     a = np.asarray(xs) * 1e3
     return {"mean": float(a.mean()), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
-
-
-def _as(cls, reason: str, action: Optional[str] = None):
-    e = cls(reason)
-    e.action = action
-    return e

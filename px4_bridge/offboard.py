@@ -41,7 +41,7 @@ from metatune_torch.online import OnlineController
 from . import setpoints
 from .convert import R_from_yaw, R_to_quat, yaw_from_R
 from .leadin import Chunk
-from .link import LinkError, MavLink, SetpointStreamer
+from .link import CommandFailed, LinkError, MavLink, SetpointStreamer
 from .params import (GainStreamer, ParamClient, mc_gain_bounds, mc_gains, mode_params, thrust_to_normalised,
                      torque_scale)
 from .telemetry import SampleAge
@@ -373,7 +373,7 @@ class OffboardLoop:
                 w = self._late
                 if len(w) == w.maxlen and sum(w) > self.cfg.max_late_fraction * w.maxlen:
                     # a controller starved of CPU flies worse than PX4's own: hand over
-                    raise _abort(CannotKeepUp, f"companion loop cannot keep up: {sum(w)} of the last {w.maxlen} "
+                    raise make_abort(CannotKeepUp, f"companion loop cannot keep up: {sum(w)} of the last {w.maxlen} "
                                            f"ticks late by more than {self.dt * 1e3:.0f} ms", self.cfg.on_divergence)
             t_tick, self._t_next = self._t_next, self._t_next + self.dt
             self._tick(ctl, chunk, k, now, t_tick, record)
@@ -401,12 +401,12 @@ class OffboardLoop:
         u = ctl.step(y, r, f)
         gains = ctl.gains
         if not bool(torch.isfinite(u).all()):
-            raise _abort(Diverged, "non-finite command", cfg.on_divergence)
+            raise make_abort(Diverged, "non-finite command", cfg.on_divergence)
         err = float(np.linalg.norm(s.p - r[0, L.R_P].numpy()))
         if err > cfg.max_pos_error:
-            raise _abort(Diverged, f"position error {err:.2f} m > {cfg.max_pos_error} m", cfg.on_divergence)
+            raise make_abort(Diverged, f"position error {err:.2f} m > {cfg.max_pos_error} m", cfg.on_divergence)
         if s.R[2, 2] < self.cos_tilt:
-            raise _abort(Diverged, f"tilt beyond {cfg.max_tilt_deg} deg", cfg.on_divergence)
+            raise make_abort(Diverged, f"tilt beyond {cfg.max_tilt_deg} deg", cfg.on_divergence)
         if k % self.send_every == 0:
             if cfg.mode == "attitude":
                 q, thr = setpoints.attitude_setpoint(ctl.controller, ctl.xh, r, gains[:, L.G_THETA], u, self.vehicle,
@@ -437,18 +437,52 @@ def check_link(link: MavLink, cfg: OffboardConfig, now: float):
     raises the abort that stands for what failed."""
     est = link.estimate
     if est is None or now - est.t_rx > cfg.telemetry_timeout:
-        raise _abort(TelemetryLost, f"no estimate for {cfg.telemetry_timeout} s", cfg.on_telemetry_loss)
+        raise make_abort(TelemetryLost, f"no estimate for {cfg.telemetry_timeout} s", cfg.on_telemetry_loss)
     if link.heartbeat_age() > cfg.heartbeat_timeout:
-        raise _abort(TelemetryLost, f"no HEARTBEAT for {cfg.heartbeat_timeout} s", cfg.on_telemetry_loss)
+        raise make_abort(TelemetryLost, f"no HEARTBEAT for {cfg.heartbeat_timeout} s", cfg.on_telemetry_loss)
     if link.mode_name != "OFFBOARD" or not link.armed:
-        raise _abort(LeftOffboard, f"PX4 is in {link.mode_name} ({'armed' if link.armed else 'disarmed'})", None)
+        raise make_abort(LeftOffboard, f"PX4 is in {link.mode_name} ({'armed' if link.armed else 'disarmed'})", None)
     return est
 
 
-def _abort(cls, reason: str, action: Optional[str]):
+def make_abort(cls, reason: str, action: Optional[str] = None):
+    """An ``Aborted`` of type ``cls`` whose way out is ``action`` (None: PX4 is in charge)."""
     e = cls(reason)
     e.action = action
     return e
+
+
+def abort_for(e: BaseException, cfg: OffboardConfig, active: bool) -> Optional[Aborted]:
+    """The ``Aborted`` an exception raised mid-flight stands for, shared by every OFFBOARD
+    flight (``backend.PX4Backend``, ``stock.StockPX4``): itself, a refused command, a lost
+    link or Ctrl-C, each with the action its config asks for while the session is ``active``;
+    None for anything else (a bug, which the caller re-raises after making the vehicle safe)."""
+    if isinstance(e, Aborted):
+        return e
+    if isinstance(e, CommandFailed):
+        out = make_abort(CommandsLost, f"PX4 refused a command: {e}", cfg.on_interrupt if active else None)
+        out.status = "aborted:refused"
+        return out
+    if isinstance(e, LinkError):
+        return make_abort(CommandsLost, f"link: {e}", cfg.on_telemetry_loss if active else None)
+    if isinstance(e, KeyboardInterrupt):
+        return make_abort(Interrupted, "interrupted by the operator (Ctrl-C)", cfg.on_interrupt if active else None)
+    return None
+
+
+def flight_statuses(done, aborted: Optional[Aborted]) -> list:
+    """Per task: ok if flown to its end; the abort's status for the first task not done;
+    aborted:not_flown for the later ones."""
+    out, first = [], True
+    for d in done:
+        if d:
+            out.append("ok")
+        elif aborted is not None and first:
+            out.append(status_of(aborted))
+            first = False
+        else:
+            out.append("aborted:not_flown")
+    return out
 
 
 def new_record() -> dict:

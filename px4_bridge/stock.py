@@ -28,7 +28,6 @@ from __future__ import annotations
 import collections
 import logging
 import math
-from typing import Optional
 
 import numpy as np
 import torch
@@ -38,9 +37,9 @@ from metatune_torch.evaluation.backend import BackendError, FlightLog
 from metatune_torch.tasks import TaskBatch
 
 from .backend import PX4Backend
-from .link import CommandFailed, LinkError
-from .offboard import (Aborted, CannotKeepUp, CommandsLost, Diverged, Interrupted, OffboardSession, check_link,
-                       new_record, status_of)
+from .link import LinkError
+from .offboard import (CannotKeepUp, Diverged, Interrupted, OffboardSession, abort_for, check_link,
+                       flight_statuses, make_abort, new_record)
 from .telemetry import SampleAge
 
 log = logging.getLogger(__name__)
@@ -121,31 +120,15 @@ class StockPX4:
             plan = be._plan(tasks, est)
             session.enter()
             self._fly_plan(link, plan, recs, done, dt, send_every)
-        except Aborted as e:
-            aborted = e
-        except CommandFailed as e:
-            aborted = _abort(CommandsLost, f"PX4 refused a command: {e}", cfg.on_interrupt if session.active else None)
-            aborted.status = "aborted:refused"
-        except LinkError as e:
-            aborted = _abort(CommandsLost, f"link: {e}", cfg.on_telemetry_loss if session.active else None)
-        except KeyboardInterrupt:
-            aborted = _abort(Interrupted, "interrupted by the operator (Ctrl-C)",
-                             cfg.on_interrupt if session.active else None)
-        except BaseException as e:  # a bug: never leave the vehicle in OFFBOARD
-            if session.active:
-                session.leave(cfg.on_interrupt, f"{type(e).__name__}: {e}")
-            raise
+        except BaseException as e:
+            aborted = abort_for(e, cfg, session.active)
+            if aborted is None:  # a bug: never leave the vehicle in OFFBOARD
+                if session.active:
+                    session.leave(cfg.on_interrupt, f"{type(e).__name__}: {e}")
+                raise
         if aborted is not None:
             log.error("px4-stock: flight aborted (%s): %s", aborted.status, aborted)
-        status, first = [], True
-        for d in done:
-            if d:
-                status.append("ok")
-            elif aborted is not None and first:
-                status.append(status_of(aborted))
-                first = False
-            else:
-                status.append("aborted:not_flown")
+        status = flight_statuses(done, aborted)
         halt = be._finish(session, aborted)
         info = {"backend": self.name, "url": be.url, "controller": "PX4 mc_pos_control (stock parameters)",
                 "setpoint": "SET_POSITION_TARGET_LOCAL_NED p+v+a+yaw", "type_mask": TYPE_MASK_PVA_YAW,
@@ -200,7 +183,7 @@ class StockPX4:
                     if late > 0.1:
                         t_next = now
                     if len(window) == window.maxlen and sum(window) > cfg.max_late_fraction * window.maxlen:
-                        raise _abort(CannotKeepUp, f"companion loop cannot keep up: {sum(window)} of the last "
+                        raise make_abort(CannotKeepUp, f"companion loop cannot keep up: {sum(window)} of the last "
                                                    f"{window.maxlen} ticks late by more than {dt * 1e3:.0f} ms",
                                      cfg.on_divergence)
                 t_tick, t_next = t_next, t_next + dt
@@ -215,9 +198,9 @@ class StockPX4:
                 s = est.extrapolated(t_tick, cfg.extrapolate_max, age=age_of.age(est, t_tick))
                 err = float(np.linalg.norm(s.p - r[L.R_P]))
                 if err > cfg.max_pos_error:
-                    raise _abort(Diverged, f"position error {err:.2f} m > {cfg.max_pos_error} m", cfg.on_divergence)
+                    raise make_abort(Diverged, f"position error {err:.2f} m > {cfg.max_pos_error} m", cfg.on_divergence)
                 if s.R[2, 2] < cos_tilt:
-                    raise _abort(Diverged, f"tilt beyond {cfg.max_tilt_deg} deg", cfg.on_divergence)
+                    raise make_abort(Diverged, f"tilt beyond {cfg.max_tilt_deg} deg", cfg.on_divergence)
                 self.ticks += 1
                 self.late_s.append(clock.wall(max(late, 0.0)))
                 if rec is not None:
@@ -232,12 +215,6 @@ class StockPX4:
                     rec["u"].append(np.full(4, np.nan))
             if i is not None:
                 done[i] = True
-
-
-def _abort(cls, reason: str, action: Optional[str]):
-    e = cls(reason)
-    e.action = action
-    return e
 
 
 def _stats(xs) -> dict:
