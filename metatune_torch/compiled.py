@@ -1,61 +1,49 @@
-"""The ``compiled`` engine: the eager step functions fused by inductor into C++, called directly.
+"""The ``compiled`` engine: the eager step functions as C++ sweep kernels, one call per sweep.
 
 Where the time goes (DESIGN.md §5): an eager step is hundreds of tiny ops on ``(B, 3)``
 tensors, so per-op overhead, not arithmetic, sets the pace. This engine compiles the *same*
 functions the eager engine runs (``closed_loop_step`` / ``closed_loop_step_vjp``, hence the
-same module code) once per batch size, dtype and device, and calls the compiled code from
-a plain loop over steps:
+same module code) once per dtype and loop configuration, for every batch size:
 
-* **trace once, no guards at call time** — each function is traced to an ATen graph by
-  ``make_fx`` (the loop's constants are baked in; ``_fingerprint`` of the loop is part of
-  the cache key, so a changed vehicle or gain bound compiles anew) and handed to
-  inductor's ``compile_fx``. The result is called directly: no dynamo frame, no guard
-  evaluation, no per-call Python wrapper beyond AOT's runtime wrapper;
-* **lanes: the batch innermost** (:mod:`.compiled_lanes`, issue 15) — the traced graph is
-  rewritten so that every tensor is one ``(B,)`` row (a ``(B, 3)`` slice becomes three
-  rows; views, ``cat``, ``stack`` and reshapes only move rows around; the small sums,
-  norms, cross products and constant ``mm`` unroll into row arithmetic). Inputs and
-  outputs are feature-major ``(n, B)``, and the sweeps keep every series in one
-  ``(K, n, B)`` buffer (returned as a ``(B, K, n)`` view), which the adjoint's sweep reads
-  back per step without a copy. Inductor then fuses the step into a few loops over the
-  batch with contiguous loads, so its vector code (``vec_isa_ok=True``) pays; before, with
-  batch-first rows, ~90 loop nests of mixed shapes per forward step were scalar or gathered;
-* **few, fat kernels** — tiny ``@`` / ``bmm`` / ``baddbmm`` products (inner size <= 4, the
-  3×3 rotations) are unrolled into multiply-adds while tracing (:class:`_UnrollSmallMatmuls`);
-  every row with several users is stored once rather than inlined into each
-  (``realize_reads_threshold=0``: inlining made inductor's code generation ten times as
-  long and the code as slow); output rows are computed straight into their slice of the
-  output (``force_pointwise_cat=False``; the pointwise cat of ~95 rows was a chain of
-  selects per element, 0.9 ms a step);
-* **C++ all the way** — the wrapper that calls the kernels is C++ (``cpp_wrapper``),
-  intermediates come from pooled allocations (``memory_planning``).
+* **trace once** — each function is traced to an ATen graph by ``make_fx`` (the loop's
+  constants baked in; ``_fingerprint`` of the loop is part of the cache key, so a changed
+  vehicle or gain bound compiles anew), tiny ``@`` / ``bmm`` products unrolled while tracing
+  (:class:`_UnrollSmallMatmuls`);
+* **lanes: the batch innermost** (:mod:`.compiled_lanes`) — the graph is rewritten so that
+  every value is one ``(B,)`` row of the batch (views, ``cat``, small sums, norms, cross
+  products and constant ``mm`` become row arithmetic), a graph of pointwise ops only;
+* **one C++ call per sweep** (issue 15) — :func:`.compiled_lanes.sweep_source` writes that
+  graph line by line as C++ on AVX-512 vectors of the batch, inside a loop over the K steps
+  of a sweep (:class:`_SweepKernel`, g++ once, cached under inductor's cache dir). Each step
+  reads its state from and writes its results to strided series in place: the rollout's
+  trajectory lives in feature-major ``(N + 1, n, B)`` buffers allocated once, slot 0 the
+  initial state (:class:`_Rollout`), and the adjoint's sweep reads them back per step the
+  same way, ``λ`` carried between steps inside the kernel. B is an argument of the code, so
+  a new batch size compiles nothing.
 
-Measured (B = 64, float32, one thread, this 2-core VM shared with other work, CPU time):
-per call, forward step 100 -> 47-62 µs and adjoint step 280 -> 150 µs (lanes vs the
-batch-first graph, scalar); at B = 16 the lane forward step costs 55 µs and at B = 256
-76 µs, so ~50 µs of a call is fixed: the C++ wrapper makes a tensor handle for each of the
-~300 row buffers and output slices, plus AOT's Python wrapper. End to end at 64 × 2000 in
-one side-by-side run: forward rollout 558 -> 386 ms, loss + gradient 1380 -> 950 ms. Of a
-loss + gradient the compiled calls are now about half; the rest is the Python loop over
-steps (~30 µs a step), stacking the per-step results (~100 ms) and the input validation and
-crash checks over the whole trajectory (``isfinite`` over ``x``: ~130 ms), outside this file.
-Cold compile of the two lane graphs: ~17 + 44 s (vector code; scalar code compiled the
-forward in 21 instead of 30 s at the same speed at B = 64); a batch size not seen before
-compiles anew, and inductor's FX graph cache makes a later process start in seconds.
+Measured (B = 64, N = 2000, float32, one thread, this 2-core VM shared with other work, CPU
+time, side by side against the per-step inductor graphs this replaced): forward rollout
+247 -> 78 ms, loss + gradient 687 -> 151 ms; cold compile (trace + g++ -O2) ~2.5 s forward,
+~5.5 s adjoint, against ~19 + 36 s for the inductor graphs. Those spent ~50 µs of fixed cost
+per step call (a tensor handle for each of ~150 row buffers and output slices, AOT's
+wrapper) and the rollout as much again stacking per-step outputs and concatenating the
+initial state onto the trajectory; the kernel's forward step costs ~20 µs at B = 64.
 
-Measured and not taken: the batch-first graph traced on feature-major inputs (inductor
-keeps most buffers batch-first, 96 vs 100 µs, vector code 114 µs); the lane graph writing
-its outputs into preallocated buffers in place (``copy_`` into input views: 127 vs 63 µs,
-the rows are copied once more); calling inductor's ``compile_fx_inner`` directly without
-AOT's wrapper (slower, 513 vs 386 ms forward, and not cached across processes); a
-whole-sweep variant (the step inside ``torch._higher_order_ops.scan``) was no faster per
-step and took ~100 s to compile; ``-ffp-contract=fast`` gained 3–5 % at the price of
-eager-different rounding. A graph the lane rewrite does not know (a user module with an op
-along the batch) is compiled batch-first as before (raises ``NotLanes`` inside, transposed
-at the boundary).
+Where the C++ kernel cannot be written — an op it has no form for, a graph the lane rewrite
+does not fit (a user module with an op along the batch), no AVX-512, a CUDA device — the
+engine falls back to inductor graphs of one step each, called from a Python loop: the lane
+graph (``LANE_OPTIONS``) or, where the lane rewrite fails, the batch-first graph
+(``INDUCTOR_OPTIONS``), transposed at the boundary.
+
+Measured and not taken before (per-step inductor graphs): the batch-first graph on
+feature-major inputs; writing outputs into preallocated buffers in place (``copy_`` into
+input views: 127 vs 63 µs); ``compile_fx_inner`` without AOT's wrapper; a whole-sweep
+variant inside ``torch._higher_order_ops.scan`` (no faster per step, ~100 s to compile);
+``-ffp-contract=fast`` (3–5 % at the price of eager-different rounding; the kernels are
+built with ``-ffp-contract=off`` for the same reason).
 
 Numbers equal the eager engine's up to round-off (unrolled products and sums add in a naive
-order): float64 agrees to ~1e-15 relative per step and to 1e-12 over the tests' rollouts.
+order): float64 agrees to ~1e-16 relative per step and to 1e-12 over the tests' rollouts.
 """
 from __future__ import annotations
 
@@ -69,7 +57,7 @@ import torch
 from torch.overrides import TorchFunctionMode
 
 from .closed_loop import ClosedLoop, closed_loop_step, closed_loop_step_vjp
-from .compiled_lanes import NotLanes, lanes
+from .compiled_lanes import NotLanes, lanes, sweep_source
 
 # inductor settings for every graph of this engine on CPU (part of the FX-graph-cache key)
 INDUCTOR_OPTIONS = {
@@ -244,34 +232,103 @@ class CompiledEngine:
             raise RuntimeError(f"the compiled engine failed to compile {fn.__name__} ({type(e).__name__}: "
                                f"{first}); use path='eager' instead") from e
 
-    def _compile_lanes(self, fn, args, fm):
-        from torch._inductor.compile_fx import compile_fx
+    def _lane_graph(self, fn, args, fm):
+        """``fn(loop, *args)`` traced (batch-first, at ``_B_TRACE`` tasks) and rewritten to lanes,
+        traced again on the feature-major ``fm``; raises NotLanes where the rewrite does not fit."""
         from torch.fx.experimental.proxy_tensor import make_fx
 
         loop = self.loop
         wide = [torch.empty(_B_TRACE, *a.shape[1:], dtype=a.dtype, device=a.device) for a in args]
         gm = make_fx(torch.func.functionalize(lambda *a: fn(loop, *a), remove="mutations_and_views"),
                      tracing_mode="fake", _allow_non_fake_inputs=True)(*wide)
-        gm = make_fx(lanes(gm, _B_TRACE), tracing_mode="fake", _allow_non_fake_inputs=True)(*fm)
+        return make_fx(lanes(gm, _B_TRACE), tracing_mode="fake", _allow_non_fake_inputs=True)(*fm)
+
+    def _compile_lanes(self, fn, args, fm):
+        from torch._inductor.compile_fx import compile_fx
+
+        gm = self._lane_graph(fn, args, fm)
         with torch._inductor.config.patch(LANE_OPTIONS):
             return compile_fx(gm, list(fm))
 
+    # ---- the C++ sweep kernels (one call per sweep) -------------------------------------
+    def _kernel(self, fn, args, carry=None):
+        """The :class:`_SweepKernel` of ``fn`` for these feature shapes, dtype and loop config,
+        or None where it cannot be written (then the per-step inductor graphs serve). One
+        kernel serves every batch size: B is an argument of the C++ code."""
+        if args[0].device.type != "cpu":
+            return None
+        key = ("sweep", fn.__name__, tuple((tuple(a.shape[1:]), a.dtype) for a in args), _fingerprint(self.loop))
+        if key not in self._graphs:
+            self._graphs[key] = self._compile_kernel(fn, args, carry)
+        return self._graphs[key]
+
+    def _compile_kernel(self, fn, args, carry):
+        args = tuple(a.detach() for a in args)
+        fm = [_fm(a) for a in args]
+        try:
+            with torch.no_grad():
+                fn(self.loop, *args)  # modules cache their constants on first use (see _compile)
+                with _UnrollSmallMatmuls():
+                    gm = self._lane_graph(fn, args, fm)
+                return _SweepKernel(gm, args[0].dtype, carry)
+        except NotLanes:
+            return None
+        except Exception as e:
+            first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+            raise RuntimeError(f"the compiled engine failed to compile {fn.__name__} ({type(e).__name__}: "
+                               f"{first}); use path='eager' instead") from e
+
+    def sweeper(self, x0, xh0, y0, ref, dist, noise):
+        """A rollout of ``ref.shape[1]`` steps in preallocated feature-major buffers (see
+        :class:`_Rollout`), for ``rollout.simulate``."""
+        _refuse_graphs((x0, xh0, ref, dist, noise))
+        return _Rollout(self, x0, xh0, y0, ref, dist, noise)
+
     # ---- one step ----------------------------------------------------------------------
     def step(self, x, xh, r, d, n_next, gains):
-        args = (x, xh, r, d, n_next, gains)
-        _refuse_graphs(args)
-        with torch.no_grad():
-            return tuple(_bf(o) for o in self._graph(closed_loop_step, args)(*(_fm(a) for a in args)))
+        out = self.steps(x, xh, *(t[:, None] for t in (r, d, n_next, gains)))
+        return tuple(o[:, 0] for o in out)
 
     def step_vjp(self, x, xh, u, y_next, x_next, r, d, n_next, gains, w, lam_x, lam_xh):
-        args = (x, xh, u, y_next, x_next, r, d, n_next, gains, w, lam_x, lam_xh)
-        _refuse_graphs(args)
-        with torch.no_grad():
-            return tuple(_bf(o) for o in self._graph(closed_loop_step_vjp, args)(*(_fm(a) for a in args)))
+        out = self.steps_vjp(*(t[:, None] for t in (x, xh, u, y_next, x_next, r, d, n_next, gains)), w, lam_x, lam_xh)
+        return (*out[:2], *(o[:, 0] for o in out[2:]))
 
     # ---- sweeps ---------------------------------------------------------------------------
     def steps(self, x, xh, r, d, n_next, gains):
         _refuse_graphs((x, xh, r, d, n_next, gains))
+        B, K = r.shape[:2]
+        kern = self._kernel(closed_loop_step, (x, xh, r[:, 0], d[:, 0], n_next[:, 0], gains[:, 0]))
+        if kern is None:
+            return self._steps_per_call(x, xh, r, d, n_next, gains)
+        X, XH = (x.new_empty(K + 1, t.shape[1], B) for t in (x, xh))
+        Y = x.new_empty(K + 1, kern.out_rows[3], B)
+        U, ELL = x.new_empty(K, kern.out_rows[0], B), x.new_empty(K, B)
+        X[0].copy_(x.detach().t())
+        XH[0].copy_(xh.detach().t())
+        _fwd_into(kern, K, (X, XH, Y, U, ELL), 0, r, d, n_next, gains, None)
+        return U.permute(2, 0, 1), ELL.t(), X[1:].permute(2, 0, 1), Y[1:].permute(2, 0, 1), XH[1:].permute(2, 0, 1)
+
+    def steps_vjp(self, x, xh, u, y_next, x_next, r, d, n_next, gains, w, lam_x, lam_xh):
+        series = (x, xh, u, y_next, x_next, r, d, n_next, gains)
+        _refuse_graphs((*series, w, lam_x, lam_xh))
+        B, K = u.shape[:2]
+        # lam_x, lam_xh (inputs 10, 11) come from the previous step's outputs 0, 1
+        kern = self._kernel(closed_loop_step_vjp, (*(t[:, 0] for t in series), w, lam_x, lam_xh), carry={10: 0, 11: 1})
+        if kern is None:
+            return self._steps_vjp_per_call(*series, w, lam_x, lam_xh)
+        carried = [x.new_empty(2, n, B) for n in kern.out_rows[:2]]
+        grads = [x.new_empty(K, n, B) for n in kern.out_rows[2:]]
+        w = w.detach()
+        ins = [_series(t) for t in series] + [(w, 0, 0, w.stride(0), None), _series(lam_x), _series(lam_xh)]
+        outs = [(c, c.stride(0), c.stride(1), True) for c in carried] + [(g, g.stride(0), g.stride(1), False)
+                                                                        for g in grads]
+        with torch.no_grad():
+            kern(K, B, True, ins, outs)
+        lam = [c[(K - 1) % 2].t() for c in carried]  # the last step written: slot (K - 1) % 2
+        return (*lam, *(g.permute(2, 0, 1) for g in grads))
+
+    # ---- per-step inductor graphs (where no sweep kernel can be written) ------------------
+    def _steps_per_call(self, x, xh, r, d, n_next, gains):
         with torch.no_grad(), _no_gc():
             series = [feature_major(t) for t in (r, d, n_next, gains)]
             run = self._graph(closed_loop_step, (x, xh, *(t[:, 0] for t in (r, d, n_next, gains))))
@@ -283,9 +340,8 @@ class CompiledEngine:
                 outs.append(out)
             return tuple(_stack_fm(s) for s in zip(*outs))
 
-    def steps_vjp(self, x, xh, u, y_next, x_next, r, d, n_next, gains, w, lam_x, lam_xh):
+    def _steps_vjp_per_call(self, x, xh, u, y_next, x_next, r, d, n_next, gains, w, lam_x, lam_xh):
         series = (x, xh, u, y_next, x_next, r, d, n_next, gains)
-        _refuse_graphs((*series, w, lam_x, lam_xh))
         with torch.no_grad(), _no_gc():
             run = self._graph(closed_loop_step_vjp, (*(t[:, 0] for t in series), w, lam_x, lam_xh))
             series = [feature_major(t) for t in series]
@@ -296,6 +352,158 @@ class CompiledEngine:
                 grads.append(g)
             grads.reverse()
             return (_bf(lam_x), _bf(lam_xh), *(_stack_fm(s) for s in zip(*grads)))
+
+
+class _Rollout:
+    """The rollout's trajectories in feature-major buffers, filled in place chunk by chunk:
+    ``x``, ``xh``, ``y`` as ``(N + 1, n, B)`` with slot 0 the initial state, ``u`` as
+    ``(N, 4, B)``, ``ell`` as ``(N, B)``. The sweep kernel reads each step's state from its
+    slot and writes the next one into the next slot, so the trajectory is never stacked,
+    concatenated or copied; :meth:`outputs` hands out ``(B, N(+1), n)`` views of it, which
+    the adjoint's sweep reads back in place."""
+
+    def __init__(self, engine, x0, xh0, y0, ref, dist, noise):
+        B, N = ref.shape[:2]
+        self.engine, self.ref, self.dist, self.noise = engine, ref.detach(), dist.detach(), noise.detach()
+        self.X, self.XH, self.Y = (x0.new_empty(N + 1, t.shape[1], B) for t in (x0, xh0, y0))
+        self.X[0].copy_(x0.detach().t())
+        self.XH[0].copy_(xh0.detach().t())
+        self.Y[0].copy_(y0.detach().t())
+        self.U = self.ELL = None
+
+    def state(self, k):
+        """``(x, y, xh)`` at step k, ``(B, n)`` views."""
+        return self.X[k].t(), self.Y[k].t(), self.XH[k].t()
+
+    def run(self, k0, k1, gains, index):
+        """Steps ``k0 .. k1 - 1`` with the gains ``gains[:, index[k - k0]]`` (``gains``
+        ``(B, J, 18)``, ``index`` ``(k1 - k0,)`` int64)."""
+        eng, X = self.engine, self.X
+        _refuse_graphs((gains,))
+        r, d, n = self.ref[:, k0:k1], self.dist[:, k0:k1], self.noise[:, k0 + 1:k1 + 1]
+        gains = gains.detach()
+        x, y, xh = self.state(k0)
+        kern = eng._kernel(closed_loop_step, (x, xh, r[:, 0], d[:, 0], n[:, 0], gains[:, int(index[0])]))
+        if self.U is None:
+            N, B = X.shape[0] - 1, X.shape[-1]
+            self.U = X.new_empty(N, kern.out_rows[0] if kern else U_DIM, B)
+            self.ELL = X.new_empty(N, B)
+        if kern is None:  # per-step graphs, their results copied into the buffers
+            out = eng._steps_per_call(x, xh, r, d, n, gains.transpose(0, 1)[index].transpose(0, 1))
+            for buf, o, first in zip((self.U, self.ELL, X, self.Y, self.XH), out, (0, 0, 1, 1, 1)):
+                buf[k0 + first:k1 + first].copy_(o.permute(1, 2, 0) if o.dim() == 3 else o.t())
+            return
+        _fwd_into(kern, k1 - k0, (X, self.XH, self.Y, self.U, self.ELL), k0, r, d, n, gains, index)
+
+    def outputs(self):
+        """``(u, ell, x, y, xh)`` as ``(B, N(+1), n)`` views of the buffers."""
+        return (self.U.permute(2, 0, 1), self.ELL.t(), self.X.permute(2, 0, 1), self.Y.permute(2, 0, 1),
+                self.XH.permute(2, 0, 1))
+
+
+U_DIM = 4  # the command's width, for the buffers of a rollout without a sweep kernel
+
+
+def _fwd_into(kern, K, bufs, k0, r, d, n_next, gains, index):
+    """K closed-loop steps from slot ``k0`` of the feature-major buffers ``(X, XH, Y, U, ELL)``
+    (the states read from slot k, the next ones written to slot k + 1); ``r``, ``d``,
+    ``n_next`` batch-first series of the K steps read in place; ``gains`` the K per-step
+    gains ``(B, K, 18)``, or with ``index`` the table ``(B, J, 18)`` read at ``index[k]``."""
+    X, XH, Y, U, ELL = bufs
+    B = X.shape[-1]
+    state = lambda buf, k: (buf[k], buf.stride(0), buf.stride(1), 1, None)  # noqa: E731
+    g = _series(gains) if index is None else (gains[:, 0], gains.stride(1), gains.stride(2), gains.stride(0),
+                                              index)
+    ins = [state(X, k0), state(XH, k0), _series(r), _series(d), _series(n_next), g]
+    outs = [(U[k0], U.stride(0), U.stride(1), False), (ELL[k0], ELL.stride(0), 0, False),
+            (X[k0 + 1], X.stride(0), X.stride(1), False), (Y[k0 + 1], Y.stride(0), Y.stride(1), False),
+            (XH[k0 + 1], XH.stride(0), XH.stride(1), False)]
+    with torch.no_grad():
+        kern(K, B, False, ins, outs)
+
+
+class _SweepKernel:
+    """A lane graph compiled to C++ by :func:`.compiled_lanes.sweep_source`: ``sweep`` runs K
+    steps in one call on strided series (see the C comment there for the descriptors)."""
+
+    _CXXFLAGS = ("-O2", "-march=native", "-ffp-contract=off", "-shared", "-fPIC", "-w")
+
+    def __init__(self, gm, dtype, carry=None):
+        import ctypes
+        import hashlib
+        import subprocess
+        import tempfile
+
+        if torch.backends.cpu.get_cpu_capability() != "AVX512":
+            raise NotLanes("the C++ sweep kernels are written for AVX-512")
+        src, uses = sweep_source(gm, dtype, carry)
+        tag = "d8" if dtype == torch.float64 else "f16"
+        lib_torch = ctypes.CDLL(os.path.join(os.path.dirname(torch.__file__), "lib", "libtorch_cpu.so"))
+        fns = []
+        for name in ("sin", "cos", "pow"):  # the SLEEF vector functions ATen's own vector code calls
+            sym = getattr(lib_torch, f"Sleef_{name}{tag}_u10", None)
+            if sym is None and uses[name]:
+                raise NotLanes(f"this torch exports no Sleef_{name}{tag}_u10")
+            fns.append(ctypes.cast(sym, ctypes.c_void_p).value if sym is not None else None)
+        cxx = os.environ.get("CXX") or torch._inductor.config.cpp.cxx[-1] or "g++"
+        digest = hashlib.sha256("\n".join((src, cxx, *self._CXXFLAGS, torch.__version__)).encode()).hexdigest()[:32]
+        from torch._inductor.runtime.cache_dir_utils import cache_dir
+        folder = os.path.join(cache_dir(), "metatune_sweeps")  # under inductor's: cold means cold
+        os.makedirs(folder, exist_ok=True)
+        so = os.path.join(folder, f"{digest}.so")
+        if not os.path.exists(so):
+            with tempfile.TemporaryDirectory(dir=folder) as tmp:
+                cpp = os.path.join(tmp, "sweep.cpp")
+                with open(cpp, "w") as f:
+                    f.write(src)
+                res = subprocess.run([cxx, *self._CXXFLAGS, cpp, "-o", os.path.join(tmp, "sweep.so")],
+                                     capture_output=True, text=True)
+                if res.returncode:
+                    raise RuntimeError(f"C++ compile of a sweep kernel failed: {res.stderr[-2000:]}")
+                os.replace(os.path.join(tmp, "sweep.so"), so)  # atomic: a parallel process sees all or none
+        self.lib = ctypes.CDLL(so)
+        self.lib.set_math(*(ctypes.c_void_p(f) for f in fns))
+        self.lib.sweep.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p]
+        self.lib.sweep.restype = None
+        self.dtype = dtype
+        # rows of each output ((n, B) -> n, (B,) -> 1), for the caller's buffers
+        out = next(n for n in gm.graph.nodes if n.op == "output").args[0]
+        self.out_rows = [1 if v.meta["val"].dim() <= 1 else v.meta["val"].shape[0] for v in out]
+
+    def __call__(self, K, B, reverse, ins, outs):
+        """``ins``: per graph input ``(tensor, step_stride, row_stride, task_stride, index)``,
+        the tensor's ``data_ptr`` the first step's first row; ``index``: None or an int64
+        table of K step slots. ``outs``: per output ``(tensor, step_stride, row_stride, carried)``,
+        task stride 1. Strides in elements."""
+        keep = []  # scratch and tables alive until the call returns
+        d_in = []
+        for t, sk, sj, sb, idx in ins:
+            assert t.dtype == self.dtype
+            scratch = 0
+            if sb != 1:  # gathered into (rows, B) per step
+                s = torch.empty(1 if t.dim() == 1 else t.shape[-1], B, dtype=t.dtype)
+                keep.append(s)
+                scratch = s.data_ptr()
+            if idx is not None:
+                idx = idx.to(torch.int64).contiguous()
+                keep.append(idx)
+            d_in += [t.data_ptr(), sk, sj, sb, 0 if idx is None else idx.data_ptr(), scratch]
+        d_out = []
+        for t, sk, sj, carried in outs:
+            assert t.dtype == self.dtype
+            d_out += [t.data_ptr(), sk, sj, int(carried)]
+        di = torch.tensor(d_in, dtype=torch.int64)
+        do = torch.tensor(d_out, dtype=torch.int64)
+        self.lib.sweep(K, B, int(reverse), di.data_ptr(), do.data_ptr())
+
+
+def _series(t):
+    """A batch-first series ``(B, K, n)`` (or one step ``(B, n)``, constant in time) as a sweep
+    kernel input, read in place."""
+    t = t.detach()
+    if t.dim() == 2:
+        return (t, 0, t.stride(1), t.stride(0), None)
+    return (t[:, 0], t.stride(1), t.stride(2), t.stride(0), None)
 
 
 def _fm(t):

@@ -44,7 +44,7 @@ def simulate(loop: ClosedLoop, gains: Union[torch.Tensor, PolicyGains], x0, xh0,
     """Roll the loop out; gradients flow where the caller's grad mode lets them.
     ``path`` picks the step engine (``engines.PATHS``)."""
     B, N = validate_inputs(x0, xh0, ref, dist, noise, task_features)
-    steps = make_engine(loop, path).steps
+    engine = make_engine(loop, path)
     policy = gains if isinstance(gains, PolicyGains) else None
     if policy is None:
         validate_schedule(gains, B, N)
@@ -53,22 +53,33 @@ def simulate(loop: ClosedLoop, gains: Union[torch.Tensor, PolicyGains], x0, xh0,
         chunk = policy.period_steps  # one sweep per policy update
     x, xh = x0, xh0
     y = y0 = loop.measurement.step(x0, noise[:, 0])
+    # an engine with a sweeper (the compiled one) writes the whole trajectory into buffers
+    # it allocates once, slot 0 the initial state: no per-chunk results to stack and join
+    sweeper = engine.sweeper(x0, xh0, y0, ref, dist, noise) if hasattr(engine, "sweeper") else None
     outs, thetas, feats = [], [], []
     for k0 in range(0, N, chunk):
         k1 = min(k0 + chunk, N)
         if policy is None:
-            G = time_major_take(gains, schedule_index(N, gains.shape[1], gains.device))
+            table, index = gains, schedule_index(N, gains.shape[1], gains.device)
         else:
             tk = None if task_features is None else task_features[:, k0]
             f = policy.features(k0 * loop.dt, y.detach(), xh.detach(), ref[:, k0], tk).detach()
             theta = policy.next_gains(thetas[-1] if thetas else None, f)
             feats.append(f)
             thetas.append(theta)
-            G = theta[:, None].expand(B, k1 - k0, theta.shape[-1])
-        out = steps(x, xh, ref[:, k0:k1], dist[:, k0:k1], noise[:, k0 + 1:k1 + 1], G)
+            table, index = theta[:, None], torch.zeros(k1 - k0, dtype=torch.long, device=theta.device)
+        if sweeper is not None:
+            sweeper.run(k0, k1, table, index[k0:k1] if policy is None else index)
+            x, y, xh = sweeper.state(k1)
+            continue
+        G = time_major_take(table, index) if policy is None else table.expand(B, k1 - k0, table.shape[-1])
+        out = engine.steps(x, xh, ref[:, k0:k1], dist[:, k0:k1], noise[:, k0 + 1:k1 + 1], G)
         outs.append(out)
         x, y, xh = out[2][:, -1], out[3][:, -1], out[4][:, -1]
-    U, ell, X, Y, XH = (_join(s, first) for s, first in zip(zip(*outs), (None, None, x0, y0, xh0)))
+    if sweeper is not None:
+        U, ell, X, Y, XH = sweeper.outputs()
+    else:
+        U, ell, X, Y, XH = (_join(s, first) for s, first in zip(zip(*outs), (None, None, x0, y0, xh0)))
     crashed, first = crash.summarise(X.detach(), ref)
     return Rollout(x=X, xh=XH, u=U, y=Y, ell=ell,
                    loss=ell.mean(1), gains=gains if policy is None else torch.stack(thetas, 1),
@@ -90,7 +101,10 @@ def _join(chunks, first=None):
 
 
 def time_major_take(gains, index):
-    """``gains[:, index]`` (B, N, 18), stored time-major (see ``_join``)."""
+    """``gains[:, index]`` (B, N, 18), stored time-major (see ``_join``); fixed gains (J = 1)
+    as an expanded view, not an N-fold copy (every engine reads a stride-0 series)."""
+    if gains.shape[1] == 1:
+        return gains.expand(gains.shape[0], index.shape[0], gains.shape[2])
     return gains.transpose(0, 1)[index].transpose(0, 1)
 
 

@@ -178,3 +178,50 @@ def test_loop_fingerprint_sees_configuration_changes():
     loop = ClosedLoop.default()
     loop.controller.m = loop.controller.m + 0.1  # an edit after construction counts too
     assert base != _fingerprint(loop)
+
+
+@needs_compile
+def test_one_kernel_serves_every_batch_size(loop, engine):
+    """B is an argument of the C++ sweep kernels: a new batch size (11, not a multiple of the
+    vector width, so the masked tail lanes run) compiles nothing and still gives the eager
+    numbers, rollout and gradient, float64 and (loosely) float32."""
+    for dtype, tol in ((torch.float64, RTOL), (torch.float32, 2e-5)):
+        x0, xh0, ref, dist, noise = make_inputs(B=11, N=N, dtype=dtype)
+        gains = default_gains(11, 1, dtype)
+        results = {}
+        for path in ("eager", "compiled"):
+            if dtype == torch.float64 and path == "compiled":
+                before = len(engine._graphs)
+            g = gains.clone().requires_grad_()
+            loss, ro = adjoint_loss(loop, g, x0, xh0, ref, dist, noise, path=path)
+            results[path] = (loss.detach(), ro.x, *torch.autograd.grad(loss.sum(), g))
+            if dtype == torch.float64 and path == "compiled":
+                assert len(engine._graphs) == before, "a new batch size compiled a new kernel"
+        for i, (a, e) in enumerate(zip(results["compiled"], results["eager"])):
+            err = ((a - e).abs().max() / e.abs().max()).item()
+            assert err <= tol, f"{dtype} [{i}]: relative error {err:.2e}"
+
+
+@needs_compile
+def test_per_step_graphs_where_no_kernel_can_be_written(monkeypatch):
+    """Where the C++ kernel cannot be written (an op it has no form for, no AVX-512) the
+    engine falls back to inductor graphs of one step each; they give the eager numbers too."""
+    from metatune_torch import compiled
+    from metatune_torch.compiled_lanes import NotLanes
+
+    def refuse(*a, **k):
+        raise NotLanes("refused by the test")
+
+    monkeypatch.setattr(compiled, "_SweepKernel", refuse)
+    loop = ClosedLoop.default()  # its own engine, nothing cached
+    x0, xh0, ref, dist, noise = make_inputs(B=B, N=5)
+    gains = default_gains(B, 1)
+    results = {}
+    for path in ("eager", "compiled"):
+        g = gains.clone().requires_grad_()
+        loss, ro = adjoint_loss(loop, g, x0, xh0, ref, dist, noise, path=path)
+        results[path] = (loss.detach(), ro.x, ro.u, ro.ell, *torch.autograd.grad(loss.sum(), g))
+    graphs = make_engine(loop, "compiled")._graphs
+    assert all(v is None for k, v in graphs.items() if k[0] == "sweep")  # no kernel was made
+    assert {k[0] for k in graphs} >= {"closed_loop_step", "closed_loop_step_vjp"}  # the per-step graphs ran
+    assert_close(results["compiled"], results["eager"], "per-step graphs vs eager")
