@@ -98,7 +98,9 @@ def _bench(args, sitl) -> int:
     n_steps = max(1, int(round(args.duration / art.dt)))
     cells = [(float(v), 0, k) for k in args.kinds for v in args.speeds]
     tasks = cell_tasks(cells, [0], n_steps, art.dt)
-    rate = args.rate if args.rate else min(100.0, 1.0 / art.dt)
+    # every control tick (OffboardConfig's default, 200 Hz, capped at 1/dt by the loop): a 10 ms
+    # hold of a 5 ms controller's command cost the tuned policy half its margin on the peer
+    rate = args.rate if args.rate else 1.0 / art.dt
     overrides = dict(_kv(x) for x in args.offboard)
 
     def backends():
@@ -244,7 +246,7 @@ def main(argv=None) -> int:
     ap.add_argument("--artefact", default=None, help="artefact.pt to fly (default: the default gains)")
     ap.add_argument("--dt", type=float, default=0.005, help="control period of the default-gains artefact (s)")
     ap.add_argument("--rate", type=float, default=None,
-                    help="companion SET_ATTITUDE_TARGET rate, Hz (default min(100, 1/dt))")
+                    help="companion SET_ATTITUDE_TARGET rate, Hz (default 1/dt: every control tick)")
     ap.add_argument("--setpoint-rate", type=float, default=50.0, help="stock SET_POSITION_TARGET rate, Hz (default 50)")
     ap.add_argument("--kinds", nargs="+", default=["circle_2d", "figure8"])
     ap.add_argument("--speeds", nargs="+", type=float, default=[2.0, 3.0, 4.0])

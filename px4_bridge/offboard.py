@@ -58,8 +58,8 @@ class OffboardConfig:
     """Settings of the offboard loop (times in vehicle seconds, see ``clock.py``)."""
 
     mode: str = "rates"               # "attitude": type_mask 7 (R_d + thrust); "rates": 128 (Ω + thrust)
-    setpoint_rate_hz: float = 100.0   # SET_ATTITUDE_TARGET rate, >= 50 (a divisor of 1/dt)
-    estimate_rate_hz: float = 100.0   # ODOMETRY asked for (PX4 delivers at most ~124 Hz)
+    setpoint_rate_hz: float = 200.0   # SET_ATTITUDE_TARGET rate, >= 50 (a divisor of 1/dt; above: every tick)
+    estimate_rate_hz: float = 125.0   # ODOMETRY asked for: EKF2's 8 ms output period (PX4 gives <= ~124 Hz)
     truth_rate_hz: float = 50.0       # HIL_STATE_QUATERNION (SIH ground truth); 0: not asked for
     telemetry_timeout: float = 0.25   # s without a new estimate -> land
     heartbeat_timeout: float = 3.0    # s without HEARTBEAT -> land
@@ -285,7 +285,7 @@ class OffboardLoop:
         self.link, self.art, self.cfg, self.params = link, artefact, cfg, params
         # the flown airframe's rotors scale MC_* and thrust; the controller keeps the artefact's model
         self.vehicle, self.dt = airframe or artefact.vehicle, float(artefact.dt)
-        self.send_every = max(1, int(round(1.0 / (cfg.setpoint_rate_hz * self.dt))))
+        self.send_every = send_every(cfg.setpoint_rate_hz, self.dt)
         if 1.0 / (self.send_every * self.dt) < 50.0 - 1e-9:
             raise ValueError(f"setpoint rate {1 / (self.send_every * self.dt):.1f} Hz < 50 Hz at dt = {self.dt} s")
         self.type_mask = setpoints.MODES[cfg.mode]
@@ -429,6 +429,12 @@ class OffboardLoop:
             record["att_est"].append(s.R.reshape(9))
             record["gains"].append(gains[0].numpy().copy())
             record["u"].append(u[0].numpy().copy())
+
+
+def send_every(setpoint_rate_hz: float, dt: float) -> int:
+    """Ticks of ``dt`` s between two setpoints sent at ``setpoint_rate_hz`` (every tick when
+    the rate is at or above the control rate ``1/dt``)."""
+    return max(1, int(round(1.0 / (setpoint_rate_hz * dt))))
 
 
 def check_link(link: MavLink, cfg: OffboardConfig, now: float):

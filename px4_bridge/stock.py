@@ -39,7 +39,7 @@ from metatune_torch.tasks import TaskBatch
 from .backend import PX4Backend
 from .link import LinkError
 from .offboard import (CannotKeepUp, Diverged, Interrupted, OffboardSession, abort_for, check_link,
-                       flight_statuses, make_abort, new_record)
+                       flight_statuses, make_abort, new_record, send_every)
 from .telemetry import SampleAge
 
 log = logging.getLogger(__name__)
@@ -102,7 +102,7 @@ class StockPX4:
         be, cfg = self.backend, self.backend.cfg
         tasks = tasks.to(dtype=torch.float64, device="cpu")
         B, dt = tasks.batch, float(tasks.dt)
-        send_every = max(1, int(round(1.0 / (self.setpoint_rate_hz * dt))))
+        every = send_every(self.setpoint_rate_hz, dt)
         link = be._connect()
         try:
             be._ready(link)
@@ -119,7 +119,7 @@ class StockPX4:
             truth = be._wait_truth(link, est) if "HIL_STATE_QUATERNION" in rates else False
             plan = be._plan(tasks, est)
             session.enter()
-            self._fly_plan(link, plan, recs, done, dt, send_every)
+            self._fly_plan(link, plan, recs, done, dt, every)
         except BaseException as e:
             aborted = abort_for(e, cfg, session.active)
             if aborted is None:  # a bug: never leave the vehicle in OFFBOARD
@@ -132,7 +132,7 @@ class StockPX4:
         halt = be._finish(session, aborted)
         info = {"backend": self.name, "url": be.url, "controller": "PX4 mc_pos_control (stock parameters)",
                 "setpoint": "SET_POSITION_TARGET_LOCAL_NED p+v+a+yaw", "type_mask": TYPE_MASK_PVA_YAW,
-                "setpoint_rate_hz": 1.0 / (send_every * dt), "telemetry_requested": rates,
+                "setpoint_rate_hz": 1.0 / (every * dt), "telemetry_requested": rates,
                 "truth_source": "hil_state_quaternion" if truth else "estimate", "truth_frame": link.truth_frame.how,
                 "ticks": self.ticks, "overruns": self.overruns, "stale_estimates": self.stale, "coasted_ticks": 0,
                 "tick_late_ms": _stats(self.late_s), "aborted": None if aborted is None else str(aborted),

@@ -15,8 +15,10 @@ backend:
   time_scale: 1.0                 # vehicle s per wall s: PX4_SIM_SPEED_FACTOR (lockstep SIH), 1 = real time
   mode: rates                     # rates: SET_ATTITUDE_TARGET type_mask 128 (body rates + thrust)
                                   # attitude: type_mask 7 (attitude + thrust)
-  setpoint_rate_hz: 100.0         # >= 50, a divisor of the artefact's control rate
-  estimate_rate_hz: 100.0         # ODOMETRY (PX4's EKF) asked for; PX4 delivers <= ~124 Hz
+  setpoint_rate_hz: 200.0         # >= 50, a divisor of the artefact's control rate (above it: every tick);
+                                  # every tick, as trained: a 10 ms hold halved the policy's gain on the peer
+  estimate_rate_hz: 125.0         # ODOMETRY asked for: PX4's EKF output rate (8 ms), so no sample is
+                                  # skipped or held twice (100 Hz resamples the 8 ms grid into 8/16 ms gaps)
   truth_rate_hz: 50.0             # HIL_STATE_QUATERNION (SIH ground truth); 0 = not asked for
   telemetry_timeout: 0.25         # s without a new estimate -> AUTO.LAND
   coast_after: 0.025              # s: an estimate older than this (PX4's timestamps) is not used,
