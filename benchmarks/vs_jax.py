@@ -14,8 +14,9 @@ same ``TaskDistribution(...).sample(B, seed, dtype)`` batch (converted with NumP
    must equal ``adjoint_loss`` (``--check-paths``, default ``eager``) to ``--tol``
    relative (max abs difference / max abs). Exits with status 1 and says which if not.
 2. Compile times: JAX's jit of the forward and of loss + gradient, and ours cold (the
-   compiled engine's two graphs on a fresh ``TORCHINDUCTOR_CACHE_DIR``, at a batch size
-   nothing else in this process uses), each as the first call minus a steady one, wall s.
+   compiled engine's two C++ sweep kernels, traced and built with g++ under a fresh
+   ``TORCHINDUCTOR_CACHE_DIR``, where the engine keeps them, at a batch size nothing else in
+   this process uses), each as the first call minus a steady one, wall s.
 3. Timings (float32, one CPU, ``torch.set_num_threads(1)``), process CPU seconds, medians of
    ``--repeats`` interleaved rounds over all cells and both sides after a warm-up: cells
    B × N = 64×500, 64×2000, 64×4000, 1024×200 with fixed gains and 64×2000 with
@@ -218,7 +219,7 @@ class Cell:
 
 
 def compile_times(loop, jl, B=48, n=100):
-    """``{name: s}``: JAX jit of forward and of loss + gradient, and our two compiled graphs
+    """``{name: s}``: JAX jit of forward and of loss + gradient, and our two compiled kernels
     cold, each the first call minus a steady one at B tasks (a size nothing else uses)."""
     cell = Cell(loop, jl, TaskDistribution(duration=n * DT).sample(B, seed=5, dtype=torch.float32), n, 1, "fixed")
     return {"JAX jit forward": first_call_overhead(cell.jax_fwd),

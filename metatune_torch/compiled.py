@@ -446,7 +446,9 @@ class _SweepKernel:
                 raise NotLanes(f"this torch exports no Sleef_{name}{tag}_u10")
             fns.append(ctypes.cast(sym, ctypes.c_void_p).value if sym is not None else None)
         cxx = os.environ.get("CXX") or torch._inductor.config.cpp.cxx[-1] or "g++"
-        digest = hashlib.sha256("\n".join((src, cxx, *self._CXXFLAGS, torch.__version__)).encode()).hexdigest()[:32]
+        # -march=native: the CPU is part of the key, in case a cache dir is shared between machines
+        digest = hashlib.sha256("\n".join((src, cxx, *self._CXXFLAGS, torch.__version__, _cpu_id())).encode())
+        digest = digest.hexdigest()[:32]
         from torch._inductor.runtime.cache_dir_utils import cache_dir
         folder = os.path.join(cache_dir(), "metatune_sweeps")  # under inductor's: cold means cold
         os.makedirs(folder, exist_ok=True)
@@ -495,6 +497,16 @@ class _SweepKernel:
         di = torch.tensor(d_in, dtype=torch.int64)
         do = torch.tensor(d_out, dtype=torch.int64)
         self.lib.sweep(K, B, int(reverse), di.data_ptr(), do.data_ptr())
+
+
+def _cpu_id():
+    """The CPU's model and feature flags (Linux), or the platform's processor name."""
+    import platform
+    try:
+        with open("/proc/cpuinfo") as f:
+            return "".join(sorted({ln for ln in f if ln.startswith(("model name", "flags"))}))
+    except OSError:
+        return platform.processor() or platform.machine()
 
 
 def _series(t):
