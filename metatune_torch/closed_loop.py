@@ -153,10 +153,19 @@ class CrashCriteria:
         parameter entry reaches it within a step, and the full 95-wide state made this check
         a tenth of a loss + gradient at B = 64 (issue 15's profile)."""
         import math
+        # elementwise ops on (B, N+1) slices only: a reduction over the feature dimension of
+        # the compiled engine's feature-major storage (stride B) ran unvectorised, 30 of the
+        # 78 ms of a B = 64, N = 2000 forward (issue 15's profile); slices are fast in either layout
         cos_tilt = x[..., 14]  # R[2,2] = e3 · R e3
         pos_ref = torch.cat((ref[..., L.R_P], ref[:, -1:, L.R_P]), dim=1)
-        err = (x[..., L.X_P] - pos_ref).norm(dim=-1)
-        bad = ~torch.isfinite(x[..., :L.X_BODY_DIM]).all(-1)
+        d = [x[..., i] - pos_ref[..., i] for i in range(3)]
+        err = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
+        # v·0 is 0 for a finite v and NaN for ±inf or NaN, so the sum is NaN iff one entry is
+        # not finite (a plain sum could also overflow)
+        nan_if_bad = x[..., 0] * 0
+        for i in range(1, L.X_BODY_DIM):
+            nan_if_bad = nan_if_bad + x[..., i] * 0
+        bad = torch.isnan(nan_if_bad)
         bad |= cos_tilt < math.cos(math.radians(self.max_tilt_deg))
         bad |= err > self.max_pos_error
         return bad
