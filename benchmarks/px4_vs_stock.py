@@ -160,7 +160,8 @@ def _bench(args, sitl) -> int:
                         be, stock = backends()
     finally:
         be.close()
-    print(_report(args, cells, res, flights, label, time_scale, time.monotonic() - t0, restarts))
+    print(_report(args, cells, res, flights, label, time_scale, time.monotonic() - t0, restarts,
+                  reach=_reach(tasks, SIH_QUADX)))
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"cells": cells, "results": {m: {str(c): v for c, v in r.items()} for m, r in res.items()},
@@ -181,11 +182,23 @@ def _kv(text: str):
     return k, v
 
 
+def _reach(tasks, vehicle) -> list:
+    """Per task: ``(peak collective thrust N, peak tilt deg)`` the reference asks for with the
+    vehicle's mass and gravity alone (no drag), against ``4 max_rotor_thrust`` — a cell above
+    the rotors' range cannot be tracked by any controller (and leaves no torque to steer)."""
+    from metatune_torch import layout as L
+    a = tasks.ref[..., L.R_A].double()
+    need = a.new_tensor((0.0, 0.0, vehicle.gravity)) - a          # NED: thrust direction · f/m
+    f = vehicle.mass * need.norm(dim=-1)
+    tilt = torch.rad2deg(torch.acos((need[..., 2] / need.norm(dim=-1)).clamp(-1.0, 1.0)))
+    return [(float(f[i].max()), float(tilt[i].max())) for i in range(tasks.batch)]
+
+
 def _r(xs) -> str:
     return "[" + ", ".join("nan" if not math.isfinite(x) else f"{x:.3f}" for x in xs) + "]"
 
 
-def _report(args, cells, res, flights, label, time_scale, wall, restarts=0) -> str:
+def _report(args, cells, res, flights, label, time_scale, wall, restarts=0, reach=None) -> str:
     out = [f"\n### PX4 SITL (SIH quad-X): PX4's position controller (stock) vs the companion loop ({label})",
            f"{args.repeats} repeat(s), {args.duration:g} s tasks, time scale {time_scale:g}"
            f"{f', PX4_SIM_SPEED_FACTOR {args.speed_factor:g}' if args.speed_factor else ''}, "
@@ -193,8 +206,10 @@ def _report(args, cells, res, flights, label, time_scale, wall, restarts=0) -> s
            f"{'; companion ' + ', '.join(args.offboard) if args.offboard else ''}; RMSE m, mean ± std over the ok flights; {wall:.0f} s wall"
            f"{f'; SITL restarted {restarts}x (PX4 went away)' if restarts else ''}\n",
            "| cell | stock vs est | ours vs est | ratio (est) | stock vs truth | ours vs truth | ratio (truth) "
-           "| stock ok/n | ours ok/n | not ok |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+           "| stock ok/n | ours ok/n | not ok | peak thrust / tilt asked |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
+    f_max = 4 * SIH_QUADX.max_rotor_thrust
+    by_speed = {}
     means = {m: [] for m in METHODS}
     common = []
     aborts = 0
@@ -209,10 +224,13 @@ def _report(args, cells, res, flights, label, time_scale, wall, restarts=0) -> s
                 means[m].append(x)
         if se is not None and oe is not None:
             common.append((se, oe))
+            by_speed.setdefault(v, []).append((se, oe))
+        asked = "—" if reach is None else \
+            f"{reach[c][0]:.1f} N{' > ' if reach[c][0] > f_max else ' of '}{f_max:g} N, {reach[c][1]:.0f}°"
         ratio = lambda a, b: "—" if a is None or b is None or b <= 0 else f"{a / b:.2f}"  # noqa: E731
         out.append(f"| {kind} {v:g} m/s | {_fmt(s['est'])} | {_fmt(o['est'])} | {ratio(se, oe)} | {_fmt(s['truth'])} "
                    f"| {_fmt(o['truth'])} | {ratio(st_, ot)} | {s['status'].count('ok')}/{len(s['status'])} "
-                   f"| {o['status'].count('ok')}/{len(o['status'])} | {', '.join(bad) or '—'} |")
+                   f"| {o['status'].count('ok')}/{len(o['status'])} | {', '.join(bad) or '—'} | {asked} |")
     out += ["", "| flight | method | cells | statuses | late ticks | late frac | late p99 ms | coasted | wall s |",
             "|---|---|---|---|---|---|---|---|---|"]
     for i, f in enumerate(flights):
@@ -227,7 +245,10 @@ def _report(args, cells, res, flights, label, time_scale, wall, restarts=0) -> s
     # the ratio only over the cells both flew ok (nan when there are none)
     ratio = (statistics.fmean(a for a, _ in common) / statistics.fmean(b for _, b in common)) if common \
         else float("nan")
-    out += ["", f"px4: stock={so:.3f} ours={ou:.3f} ratio={ratio:.2f} aborts={aborts} late_frac={late:.3f}"]
+    # per speed: the same ratio of means over the kinds flown at that speed
+    speeds = " ".join(f"ratio_{v:g}ms={statistics.fmean(a for a, _ in p) / statistics.fmean(b for _, b in p):.2f}"
+                      for v, p in sorted(by_speed.items()))
+    out += ["", f"px4: stock={so:.3f} ours={ou:.3f} ratio={ratio:.2f} aborts={aborts} late_frac={late:.3f} {speeds}"]
     return "\n".join(out)
 
 
