@@ -12,14 +12,14 @@ same module code) once per dtype and loop configuration, for every batch size:
 * **lanes: the batch innermost** (:mod:`.compiled_lanes`) — the graph is rewritten so that
   every value is one ``(B,)`` row of the batch (views, ``cat``, small sums, norms, cross
   products and constant ``mm`` become row arithmetic), a graph of pointwise ops only;
-* **one C++ call per sweep** (issue 15) — :func:`.compiled_lanes.sweep_source` writes that
-  graph line by line as C++ on AVX-512 vectors of the batch, inside a loop over the K steps
-  of a sweep (:class:`_SweepKernel`, g++ once, cached under inductor's cache dir). Each step
-  reads its state from and writes its results to strided series in place: the rollout's
-  trajectory lives in feature-major ``(N + 1, n, B)`` buffers allocated once, slot 0 the
-  initial state (:class:`_Rollout`), and the adjoint's sweep reads them back per step the
-  same way, ``λ`` carried between steps inside the kernel. B is an argument of the code, so
-  a new batch size compiles nothing.
+* **one C++ call per sweep** (issue 15; :mod:`.sweep_kernel`) — :func:`.sweep_kernel.sweep_source`
+  writes that graph line by line as C++ on AVX-512 vectors of the batch, inside a loop over
+  the K steps of a sweep (:class:`.sweep_kernel._SweepKernel`: g++ once, cached under
+  inductor's cache dir). Each step reads its state from and writes its results to strided
+  series in place: the rollout's trajectory lives in feature-major ``(N + 1, n, B)``
+  buffers allocated once, slot 0 the initial state (:class:`_Rollout`), and the adjoint's
+  sweep reads them back per step the same way, ``λ`` carried between steps inside the
+  kernel. B is an argument of the code, so a new batch size compiles nothing.
 
 Measured (B = 64, N = 2000, float32, one thread, this 2-core VM shared with other work, CPU
 time, side by side against the per-step inductor graphs this replaced): forward rollout
@@ -57,7 +57,8 @@ import torch
 from torch.overrides import TorchFunctionMode
 
 from .closed_loop import ClosedLoop, closed_loop_step, closed_loop_step_vjp
-from .compiled_lanes import NotLanes, lanes, sweep_source
+from .compiled_lanes import NotLanes, lanes
+from .sweep_kernel import _SweepKernel
 
 # inductor settings for every graph of this engine on CPU (part of the FX-graph-cache key)
 INDUCTOR_OPTIONS = {
@@ -252,7 +253,7 @@ class CompiledEngine:
 
     # ---- the C++ sweep kernels (one call per sweep) -------------------------------------
     def _kernel(self, fn, args, carry=None):
-        """The :class:`_SweepKernel` of ``fn`` for these feature shapes, dtype and loop config,
+        """The :class:`.sweep_kernel._SweepKernel` of ``fn`` for these feature shapes, dtype and loop config,
         or None where it cannot be written (then the per-step inductor graphs serve). One
         kernel serves every batch size: B is an argument of the C++ code."""
         if args[0].device.type != "cpu":
@@ -420,93 +421,6 @@ def _fwd_into(kern, K, bufs, k0, r, d, n_next, gains, index):
             (XH[k0 + 1], XH.stride(0), XH.stride(1), False)]
     with torch.no_grad():
         kern(K, B, False, ins, outs)
-
-
-class _SweepKernel:
-    """A lane graph compiled to C++ by :func:`.compiled_lanes.sweep_source`: ``sweep`` runs K
-    steps in one call on strided series (see the C comment there for the descriptors)."""
-
-    _CXXFLAGS = ("-O2", "-march=native", "-ffp-contract=off", "-shared", "-fPIC", "-w")
-
-    def __init__(self, gm, dtype, carry=None):
-        import ctypes
-        import hashlib
-        import subprocess
-        import tempfile
-
-        if torch.backends.cpu.get_cpu_capability() != "AVX512":
-            raise NotLanes("the C++ sweep kernels are written for AVX-512")
-        src, uses = sweep_source(gm, dtype, carry)
-        tag = "d8" if dtype == torch.float64 else "f16"
-        lib_torch = ctypes.CDLL(os.path.join(os.path.dirname(torch.__file__), "lib", "libtorch_cpu.so"))
-        fns = []
-        for name in ("sin", "cos", "pow"):  # the SLEEF vector functions ATen's own vector code calls
-            sym = getattr(lib_torch, f"Sleef_{name}{tag}_u10", None)
-            if sym is None and uses[name]:
-                raise NotLanes(f"this torch exports no Sleef_{name}{tag}_u10")
-            fns.append(ctypes.cast(sym, ctypes.c_void_p).value if sym is not None else None)
-        cxx = os.environ.get("CXX") or torch._inductor.config.cpp.cxx[-1] or "g++"
-        # -march=native: the CPU is part of the key, in case a cache dir is shared between machines
-        digest = hashlib.sha256("\n".join((src, cxx, *self._CXXFLAGS, torch.__version__, _cpu_id())).encode())
-        digest = digest.hexdigest()[:32]
-        from torch._inductor.runtime.cache_dir_utils import cache_dir
-        folder = os.path.join(cache_dir(), "metatune_sweeps")  # under inductor's: cold means cold
-        os.makedirs(folder, exist_ok=True)
-        so = os.path.join(folder, f"{digest}.so")
-        if not os.path.exists(so):
-            with tempfile.TemporaryDirectory(dir=folder) as tmp:
-                cpp = os.path.join(tmp, "sweep.cpp")
-                with open(cpp, "w") as f:
-                    f.write(src)
-                res = subprocess.run([cxx, *self._CXXFLAGS, cpp, "-o", os.path.join(tmp, "sweep.so")],
-                                     capture_output=True, text=True)
-                if res.returncode:
-                    raise RuntimeError(f"C++ compile of a sweep kernel failed: {res.stderr[-2000:]}")
-                os.replace(os.path.join(tmp, "sweep.so"), so)  # atomic: a parallel process sees all or none
-        self.lib = ctypes.CDLL(so)
-        self.lib.set_math(*(ctypes.c_void_p(f) for f in fns))
-        self.lib.sweep.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p]
-        self.lib.sweep.restype = None
-        self.dtype = dtype
-        # rows of each output ((n, B) -> n, (B,) -> 1), for the caller's buffers
-        out = next(n for n in gm.graph.nodes if n.op == "output").args[0]
-        self.out_rows = [1 if v.meta["val"].dim() <= 1 else v.meta["val"].shape[0] for v in out]
-
-    def __call__(self, K, B, reverse, ins, outs):
-        """``ins``: per graph input ``(tensor, step_stride, row_stride, task_stride, index)``,
-        the tensor's ``data_ptr`` the first step's first row; ``index``: None or an int64
-        table of K step slots. ``outs``: per output ``(tensor, step_stride, row_stride, carried)``,
-        task stride 1. Strides in elements."""
-        keep = []  # scratch and tables alive until the call returns
-        d_in = []
-        for t, sk, sj, sb, idx in ins:
-            assert t.dtype == self.dtype
-            scratch = 0
-            if sb != 1:  # gathered into (rows, B) per step
-                s = torch.empty(1 if t.dim() == 1 else t.shape[-1], B, dtype=t.dtype)
-                keep.append(s)
-                scratch = s.data_ptr()
-            if idx is not None:
-                idx = idx.to(torch.int64).contiguous()
-                keep.append(idx)
-            d_in += [t.data_ptr(), sk, sj, sb, 0 if idx is None else idx.data_ptr(), scratch]
-        d_out = []
-        for t, sk, sj, carried in outs:
-            assert t.dtype == self.dtype
-            d_out += [t.data_ptr(), sk, sj, int(carried)]
-        di = torch.tensor(d_in, dtype=torch.int64)
-        do = torch.tensor(d_out, dtype=torch.int64)
-        self.lib.sweep(K, B, int(reverse), di.data_ptr(), do.data_ptr())
-
-
-def _cpu_id():
-    """The CPU's model and feature flags (Linux), or the platform's processor name."""
-    import platform
-    try:
-        with open("/proc/cpuinfo") as f:
-            return "".join(sorted({ln for ln in f if ln.startswith(("model name", "flags"))}))
-    except OSError:
-        return platform.processor() or platform.machine()
 
 
 def _series(t):

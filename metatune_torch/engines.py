@@ -16,7 +16,8 @@ schedule), the adjoint's backward calls ``steps_vjp`` once for the whole horizon
 ``eager`` runs ``closed_loop.closed_loop_step`` / ``closed_loop_step_vjp`` op by op in a
 Python loop (differentiable by autograd): the reference path that tests compare every
 faster path to. ``compiled`` (``compiled.py``) turns each of the same two functions into a
-C++ kernel that runs a whole sweep in one call; it must give the same numbers. It also has
+C++ kernel that runs a whole sweep in one call (written and built by ``sweep_kernel.py``
+from the lane graph of ``compiled_lanes.py``); it must give the same numbers. It also has
 ``sweeper(x0, xh0, y0, ref, dist, noise)``: the rollout's buffers, filled chunk by chunk in
 place, which ``rollout.simulate`` uses instead of ``steps`` where an engine offers it.
 """
