@@ -187,10 +187,11 @@ def _reach(tasks, vehicle) -> list:
     vehicle's mass and gravity alone (no drag), against ``4 max_rotor_thrust`` — a cell above
     the rotors' range cannot be tracked by any controller (and leaves no torque to steer)."""
     from metatune_torch import layout as L
+    from metatune_torch.reference import flatness_thrust
     a = tasks.ref[..., L.R_A].double()
-    need = a.new_tensor((0.0, 0.0, vehicle.gravity)) - a          # NED: thrust direction · f/m
-    f = vehicle.mass * need.norm(dim=-1)
-    tilt = torch.rad2deg(torch.acos((need[..., 2] / need.norm(dim=-1)).clamp(-1.0, 1.0)))
+    f = flatness_thrust(a, vehicle.mass, vehicle.gravity)[..., 0]
+    # tilt of the thrust direction g e3 − a from the world's vertical
+    tilt = torch.rad2deg(torch.acos(((vehicle.gravity - a[..., 2]) * vehicle.mass / f).clamp(-1.0, 1.0)))
     return [(float(f[i].max()), float(tilt[i].max())) for i in range(tasks.batch)]
 
 

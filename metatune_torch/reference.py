@@ -46,14 +46,19 @@ def flat_reference(traj: TrajectorySamples, gravity: float = 9.81) -> torch.Tens
     return torch.cat((traj.pos, traj.vel, acc, y0[..., None], W, dW, R.reshape(B, N, 9)), dim=-1)
 
 
+def flatness_thrust(a: torch.Tensor, mass: float, gravity: float = 9.81) -> torch.Tensor:
+    """Collective thrust ``m |g e3 − a|`` (N, shape (..., 1)) that holds the world-NED
+    acceleration ``a`` (..., 3) with no drag: what a reference asks of the rotors."""
+    return mass * (a.new_tensor((0.0, 0.0, gravity)) - a).norm(dim=-1, keepdim=True)
+
+
 def initial_estimate(p, v, R, W, a, mass: float, gravity: float = 9.81) -> torch.Tensor:
     """Observer state (B,28) at position ``p``, velocity ``v`` (world NED), attitude ``R``
     (B,9 row-major) and body rate ``W``: no disturbance estimate, and the wrench that holds
     the acceleration ``a`` (B,3, world) with the nominal ``mass`` (thrust ``m |g e3 − a|``,
     zero torque). The training tasks and the flown controller both start the ESO here."""
     z = torch.zeros_like(p)
-    spec = (p.new_tensor((0.0, 0.0, gravity)) - a).norm(dim=-1, keepdim=True)
-    return torch.cat((p, v, z, R, W, z, mass * spec, z), dim=-1)
+    return torch.cat((p, v, z, R, W, z, flatness_thrust(a, mass, gravity), z), dim=-1)
 
 
 def initial_states(ref: torch.Tensor, vehicle=None, dt: float = 0.005, params: torch.Tensor = None) -> tuple:

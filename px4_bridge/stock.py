@@ -162,7 +162,7 @@ class StockPX4:
                 log.info("GPS_GLOBAL_ORIGIN not available (%s); ground truth will be aligned to the estimate", e)
         return got
 
-    def _fly_plan(self, link, plan, recs, done, dt: float, send_every: int):
+    def _fly_plan(self, link, plan, recs, done, dt: float, every: int):
         cfg, clock = self.backend.cfg, link.clock
         cos_tilt = math.cos(math.radians(cfg.max_tilt_deg))
         window = collections.deque(maxlen=max(1, int(round(1.0 / dt))))
@@ -189,7 +189,7 @@ class StockPX4:
                 t_tick, t_next = t_next, t_next + dt
                 est = check_link(link, cfg, now)
                 r = chunk.ref[k].numpy()
-                if k % send_every == 0:
+                if k % every == 0:
                     link.send_position_target(r[L.R_P], r[L.R_V], r[L.R_A], yaw=float(r[L.R_YAW][0]),
                                               type_mask=TYPE_MASK_PVA_YAW)
                 self.stale += est.t_rx == last_t

@@ -34,6 +34,7 @@ from .. import layout as L
 from ..artefact import Artefact
 from ..closed_loop import CrashCriteria
 from ..online import OnlineController
+from ..reference import flatness_thrust
 from ..tasks import TaskBatch
 from ..vehicles import SIH_QUADX, VehicleParams, get_vehicle
 from .backend import FlightLog
@@ -88,8 +89,7 @@ class SimBackend:
         B, N, dt = tasks.batch, tasks.n_steps, tasks.dt
         plant = EvalPlant(self.vehicle, self.plant_params, B, self.dtype, self.device)
         ref = tasks.ref
-        ge3 = ref.new_tensor((0.0, 0.0, self.vehicle.gravity))
-        T0 = self.vehicle.mass * (ge3 - ref[:, 0, L.R_A]).norm(dim=-1, keepdim=True) / 4
+        T0 = flatness_thrust(ref[:, 0, L.R_A], self.vehicle.mass, self.vehicle.gravity) / 4
         plant.reset(tasks.x0, T0.expand(B, 4))
         ctrl = OnlineController(artefact, B, n_steps=N, dtype=self.dtype, device=self.device)
         hover = ref.new_tensor((self.vehicle.hover_thrust, 0.0, 0.0, 0.0)).expand(B, 4)
