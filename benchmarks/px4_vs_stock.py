@@ -17,12 +17,15 @@ ground truth (HIL_STATE_QUATERNION; PX4 sends ``time_usec = 0`` in it, so the tr
 its arrival), the stock/ours ratio, the aborts; then one row per flight (statuses, late ticks);
 and a final line::
 
-    px4: stock=<m> ours=<m> ratio=<stock/ours> aborts=<n> late_frac=<x>
+    px4: stock=<m> ours=<m> ratio=<stock/ours> aborts=<n> late_frac=<x> ratio_<v>ms=<x> ...
 
 stock / ours: the mean over the cells of each cell's mean RMSE against the estimate (cells
 where that method has an ok flight; nan for none); ratio: the same means over the cells where
 both have one; aborts: task flights of either method that did not end ok
-(``crash`` included); late_frac: the companion loop's late ticks / ticks, mean over its flights.
+(``crash`` included); late_frac: the companion loop's late ticks / ticks, mean over its flights;
+ratio_<v>ms: the ratio over the kinds flown at speed v. Each cell's row also gives the peak
+collective thrust and tilt its reference asks for (``reference.flatness_thrust``), against the
+rotors' 4 · max_rotor_thrust.
 
 Run::
 
