@@ -47,6 +47,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from metatune_torch.artefact import Artefact, load_artefact  # noqa: E402
@@ -117,6 +118,7 @@ def _bench(args, sitl) -> int:
              "%d per flight, time scale %g%s", label, args.url, len(cells),
              ", ".join(f"{k} {v:g} m/s" for v, _, k in cells), args.repeats, args.duration, args.cells_per_flight,
              time_scale, f" (SITL speed factor {args.speed_factor:g})" if args.speed_factor else "")
+    methods = tuple(m for m in METHODS if m in args.methods)
     res = {m: {c: {"est": [], "truth": [], "status": []} for c in range(len(cells))} for m in METHODS}
     flights = []
     t0 = time.monotonic()
@@ -125,7 +127,7 @@ def _bench(args, sitl) -> int:
             for c0 in range(0, len(cells), args.cells_per_flight):
                 idx = list(range(c0, min(c0 + args.cells_per_flight, len(cells))))
                 sub = tasks.split(idx)
-                order = METHODS if rep % 2 == 0 else METHODS[::-1]  # alternate who flies first
+                order = methods if rep % 2 == 0 else methods[::-1]  # alternate who flies first
                 for m in order:
                     t1 = time.monotonic()
                     fl = stock.fly(sub) if m == "stock" else be.fly(art, sub)
@@ -143,6 +145,8 @@ def _bench(args, sitl) -> int:
                                     "coasted": int(info.get("coasted_ticks", 0)), "wall_s": time.monotonic() - t1,
                                     "rmse_est": info["rmse_est"], "rmse_truth": info["rmse_truth"],
                                     "aborted": info.get("aborted")})
+                    if args.logs:
+                        _save_log(args.logs, len(flights), m, rep, idx, cells, fl)
                     log.info("repeat %d %s cells %s: %s; RMSE est %s truth %s; %d/%d ticks late (%.1f s)",
                              rep + 1, m, idx, st, _r(info["rmse_est"]), _r(info["rmse_truth"]),
                              flights[-1]["late"], flights[-1]["ticks"], flights[-1]["wall_s"])
@@ -170,6 +174,24 @@ def _bench(args, sitl) -> int:
             json.dump({"cells": cells, "results": {m: {str(c): v for c, v in r.items()} for m, r in res.items()},
                        "flights": flights, "args": vars(args)}, f, indent=1, default=str)
     return 0
+
+
+def _save_log(folder: str, n: int, method: str, rep: int, idx, cells, fl) -> None:
+    """One flight's per-tick log as ``<folder>/flight<n>_<method>.npz`` (t s; pos, pos_est,
+    pos_ref (B, N, 3) m world NED; gains (B, N, 18) where the loop records them; the companion's
+    u (B, N, 4) N, N·m, ESO state xh (B, N, 28) and att_est (B, N, 9); cells as "kind speed"), written to a temporary name and renamed so a killed run leaves no half file."""
+    os.makedirs(folder, exist_ok=True)
+    arrays = {"t": fl.t.numpy(), "pos": fl.pos.numpy(), "pos_ref": fl.pos_ref.numpy(),
+              "cells": [f"{cells[c][2]} {cells[c][0]:g}" for c in idx], "repeat": rep}
+    for name in ("pos_est", "gains"):
+        if getattr(fl, name) is not None:
+            arrays[name] = getattr(fl, name).numpy()
+    for name, a in ((fl.info or {}).get("trace") or {}).items():  # the companion's u, ESO state, attitude
+        arrays[name] = a
+    path = os.path.join(folder, f"flight{n}_{method}.npz")
+    tmp = path + ".part.npz"
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
 
 
 def _kv(text: str):
@@ -287,6 +309,10 @@ def main(argv=None) -> int:
     ap.add_argument("--max-restarts", type=int, default=3,
                     help="with --px4: restart a SITL that stopped answering this many times (default 3)")
     ap.add_argument("--json", default=None, help="also write every figure to this JSON file")
+    ap.add_argument("--logs", default=None, metavar="DIR",
+                    help="also save each flight's per-tick log (positions, estimate, reference, gains) as DIR/flight<n>_<method>.npz")
+    ap.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS),
+                    help="which to fly (default both; one alone gives no ratio)")
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args(argv)
     if a.repeats < 1 or a.cells_per_flight < 1:

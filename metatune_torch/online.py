@@ -68,9 +68,26 @@ class OnlineController:
 
     def reset(self, xh0: Optional[torch.Tensor] = None):
         self.k, self.xh, self.u, self.gains = 0, xh0, None, None
+        self._skip_observe = False
         self.desired = None  # numpy engine: R_d of the last step (GeometricController.desired;
         #                      (B,3,3) array, or a row-major 9-list for one vehicle)
         self._lists = {}
+
+    def resync(self, y: torch.Tensor, v: torch.Tensor):
+        """Put the observer's kinematic states on the measurement ``y`` (B,15) and velocity
+        ``v`` (B,3) m/s world NED, keeping its disturbance and wrench estimates; the next
+        :meth:`step` then takes ``y`` as it is (no observer update, as at the first tick).
+
+        For a measurement after a telemetry stall: the observer coasted on its model, and the
+        gap between that prediction and the fresh sample is the coast's error, which the
+        update would otherwise read as a disturbance (d̂ of several N) and act on."""
+        if self.xh is None:
+            raise ValueError("resync needs a running observer (call step first)")
+        xh = self.xh.clone()
+        xh[:, L.XH_P], xh[:, L.XH_R], xh[:, L.XH_W] = y[:, L.Y_P], y[:, L.Y_R], y[:, L.Y_W]
+        xh[:, L.XH_V] = v
+        self.xh, self._skip_observe = xh, True
+        self._lists.pop("xh", None)
 
     def initial_estimate(self, y: torch.Tensor, v0: Optional[torch.Tensor] = None,
                          a0: Optional[torch.Tensor] = None) -> torch.Tensor:
@@ -97,8 +114,9 @@ class OnlineController:
             y = self.observer.predicted_measurement(self.xh)
         if self.xh is None:
             self.xh = self.initial_estimate(y, r[:, L.R_V], r[:, L.R_A])
-        elif self.u is not None:
+        elif self.u is not None and not self._skip_observe:
             self.xh = self.observer.step(self.xh, self.u, y, self.gains[:, L.G_PSI])
+        self._skip_observe = False
         self.gains = self._gains(y, r, task_k)
         self.u = self.controller.step(self.xh, r, self.gains[:, L.G_THETA])
         self.k += 1
@@ -119,9 +137,10 @@ class OnlineController:
             y_np = as_array(y)
         if self.xh is None:
             self.xh = self.initial_estimate(y, r[:, L.R_V], r[:, L.R_A])
-        elif self.u is not None:
+        elif self.u is not None and not self._skip_observe:
             self.xh = torch.from_numpy(fast.observe(as_array(self.xh), as_array(self.u), y_np,
                                                     as_array(self.gains[:, L.G_PSI])))
+        self._skip_observe = False
         self.gains = self._gains(y, r, task_k)
         u, self.desired = fast.control(as_array(self.xh), as_array(r), as_array(self.gains[:, L.G_THETA]))
         self.u = torch.from_numpy(u)
@@ -148,11 +167,12 @@ class OnlineController:
             y1 = y[0].tolist()
         if self.xh is None:
             self.xh = self.initial_estimate(y, r[:, L.R_V], r[:, L.R_A])
-        elif self.u is not None:
+        elif self.u is not None and not self._skip_observe:
             xh1 = fast.observe1(self._as_list("xh", self.xh), self._as_list("u", self.u), y1,
                                 self._as_list("gains", self.gains)[12:18])
             self.xh = torch.tensor([xh1], dtype=torch.float64)
             self._lists["xh"] = (self.xh, xh1)
+        self._skip_observe = False
         self.gains = self._gains(y, r, task_k)
         u1, Rd = fast.control1(self._as_list("xh", self.xh), r[0].tolist(), self._as_list("gains", self.gains)[:12])
         self.u = torch.tensor([u1], dtype=torch.float64)

@@ -229,6 +229,7 @@ class PX4Backend:
                 "truth_source": "hil_state_quaternion" if truth else "estimate",
                 "truth_frame": link.truth_frame.how, "mc_params": values, "mc_clamped": clamped,
                 "ticks": loop.ticks, "overruns": loop.overruns, "stale_estimates": loop.stale, "coasted_ticks": loop.coasted,
+                "resyncs": loop.resynced,
                 "tick_compute_ms": _stats(loop.compute_s), "tick_late_ms": _stats(loop.late_s),
                 "aborted": reason, "halt": halt, "params_left_changed": self._store().snapshot(),
                 "originals_file": self._store().path, "foreign_sources": {str(k): v for k, v in link.foreign.items()},
@@ -370,6 +371,11 @@ class PX4Backend:
         att = np.full((B, N, 9), np.nan)
         pos_est = np.full((B, N, 3), np.nan)
         gains = np.full((B, N, 18), np.nan)
+        # what the companion computed per tick, for diagnosis: its wrench command and ESO state
+        trace = {"u": np.full((B, N, 4), np.nan), "xh": np.full((B, N, L.XH_DIM), np.nan),
+                 "att_est": np.full((B, N, 9), np.nan),
+                 # the estimate's vehicle time, its arrival and the tick's start, bridge clock (s)
+                 "t_sample": np.full((B, N, 3), np.nan)}
         flown = np.zeros(B, dtype=int)
         for i, r in enumerate(recs):
             if r is None or not r["pos_est"]:
@@ -378,6 +384,9 @@ class PX4Backend:
             flown[i] = n
             pos_est[i, :n] = np.stack(r["pos_est"])
             gains[i, :n] = np.stack(r["gains"])
+            for k, a in trace.items():
+                if len(r.get(k, ())) == n:   # the stock loop records no companion state
+                    a[i, :n] = np.stack(r[k])
             if truth:
                 pos[i, :n], att[i, :n] = np.stack(r["pos_true"]), np.stack(r["att_true"])
             else:
@@ -415,6 +424,7 @@ class PX4Backend:
         info["est_truth_gap_rmse"] = (t(pos_est) - t(pos)).pow(2).sum(-1).mean(-1).sqrt().tolist()
         fmt = lambda xs: "[" + ", ".join(f"{x:.3f}" for x in xs) + "]"  # noqa: E731
         info["status"] = status
+        info["trace"] = trace
         log.info("px4: %d task(s): %s; position RMSE vs truth %s m, vs PX4's estimate %s m; %d of %d ticks late, "
                  "%d coasted (no fresh estimate)", B, ", ".join(f"task {i} {st}" for i, st in enumerate(status)),
                  fmt(info["rmse_truth"]), fmt(info["rmse_est"]), info["overruns"], info["ticks"], info["coasted_ticks"])

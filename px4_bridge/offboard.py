@@ -26,7 +26,6 @@ restored on the way out; waits for the disarm end as soon as the link stops answ
 """
 from __future__ import annotations
 
-import collections
 import logging
 import math
 from dataclasses import dataclass, fields
@@ -44,7 +43,7 @@ from .leadin import Chunk
 from .link import CommandFailed, LinkError, MavLink, SetpointStreamer
 from .params import (GainStreamer, ParamClient, mc_gain_bounds, mc_gains, mode_params, thrust_to_normalised,
                      torque_scale)
-from .telemetry import SampleAge
+from .pacing import PACES, TickPacer
 
 log = logging.getLogger(__name__)
 
@@ -70,6 +69,17 @@ class OffboardConfig:
     extrapolate_max: float = 0.05     # s, longest extrapolation of a telemetry sample
     coast_after: float = 0.025        # s, an estimate older than this (telemetry.SampleAge) is not used:
                                       # the ESO coasts on its model (OnlineController.step(None))
+    resync_after: float = 0.05        # s: after a coast this long, the first fresh estimate resets the
+                                      # ESO's kinematic states (OnlineController.resync) instead of
+                                      # correcting them: the coast's error is not a disturbance; 0: never
+    pace: str = "vehicle"             # "vehicle": ticks follow the vehicle's clock read from its estimates
+                                      # (a lockstep SITL stops its clock when starved); "bridge": the
+                                      # bridge's clock (see pacing.py)
+    pace_ahead_max: float = 0.02      # s, pace "vehicle": how far past the newest estimate's time a tick
+                                      # may run before the loop waits for a newer one
+    lead: float = 0.0                 # s: the estimate given to the ESO is extrapolated this far past the
+                                      # tick (the delay from the tick to PX4's rate loop acting on its
+                                      # command); logs and safety checks keep the tick's own instant
     prestream_s: float = 0.5          # s of setpoints before asking for OFFBOARD
     command_timeout: float = 0.5      # s per COMMAND_LONG try
     command_retries: int = 3
@@ -93,6 +103,8 @@ class OffboardConfig:
             raise ValueError(f"offboard.mode must be one of {sorted(setpoints.MODES)}, got {self.mode!r}")
         if not self.setpoint_rate_hz >= 50.0:
             raise ValueError(f"offboard.setpoint_rate_hz must be >= 50 Hz, got {self.setpoint_rate_hz}")
+        if self.pace not in PACES:
+            raise ValueError(f"offboard.pace must be one of {PACES}, got {self.pace!r}")
         if self.stream_gains not in ("auto", "on", "off"):
             raise ValueError(f"offboard.stream_gains must be auto, on or off, got {self.stream_gains!r}")
         for name in ("on_divergence", "on_telemetry_loss", "on_interrupt"):
@@ -292,11 +304,10 @@ class OffboardLoop:
         self.cos_tilt = math.cos(math.radians(cfg.max_tilt_deg))
         self.streamer: Optional[GainStreamer] = None
         self.rate_gain = None
-        self.ticks = self.overruns = self.stale = self.coasted = 0
-        self._age = SampleAge()
-        self.compute_s, self.late_s = [], []   # per tick: controller time and start lateness, s
-        self._late = collections.deque(maxlen=max(1, int(round(1.0 / self.dt))))
-        self._t_next = None
+        self.ticks = self.stale = self.coasted = self.resynced = 0
+        self._coast_run = 0   # consecutive coasted ticks
+        self.pacer = TickPacer(link, cfg, self.dt, cannot_keep_up(cfg, self.dt))
+        self.compute_s = []   # per tick: controller time, s
         self._last_est_t = None
 
     # -- set-up ----------------------------------------------------------------------------------
@@ -359,45 +370,45 @@ class OffboardLoop:
     def run(self, ctl: OnlineController, chunk: Chunk, record: Optional[dict] = None):
         """Fly ``chunk`` (ticks k = 0..n−1); ``record`` (dict of lists) collects per-tick logs."""
         clock = self.link.clock
-        if self._t_next is None:
-            self._t_next = clock.now()
         for k in range(chunk.n):
-            clock.sleep_until(self._t_next)
-            now = clock.now()
-            late = now - self._t_next
-            self._late.append(late > self.dt)
-            if late > self.dt:
-                self.overruns += 1
-                if late > 0.1:  # cannot keep up: take the time as it comes, never burst to catch up
-                    self._t_next = now
-                w = self._late
-                if len(w) == w.maxlen and sum(w) > self.cfg.max_late_fraction * w.maxlen:
-                    # a controller starved of CPU flies worse than PX4's own: hand over
-                    raise make_abort(CannotKeepUp, f"companion loop cannot keep up: {sum(w)} of the last {w.maxlen} "
-                                           f"ticks late by more than {self.dt * 1e3:.0f} ms", self.cfg.on_divergence)
-            t_tick, self._t_next = self._t_next, self._t_next + self.dt
-            self._tick(ctl, chunk, k, now, t_tick, record)
-            self.compute_s.append(clock.wall(clock.now() - now))
-            self.late_s.append(clock.wall(max(late, 0.0)))
+            tick = self.pacer.wait()
+            self._tick(ctl, chunk, k, tick.now, tick.t_tick, record)
+            self.compute_s.append(clock.wall(clock.now() - tick.now))
+
+    @property
+    def overruns(self) -> int:
+        return self.pacer.overruns
+
+    @property
+    def late_s(self) -> list:
+        return self.pacer.late_s
 
     def _tick(self, ctl, chunk, k, now, t_tick, record):
         link, cfg = self.link, self.cfg
         est = check_link(link, cfg, now)
         self.stale += est.t_rx == self._last_est_t
         self._last_est_t = est.t_rx
-        self._age.update(est)
         # the ESO's time base is the tick schedule, so a late tick sees the state of its own
         # instant, not a jump (the command is late, the estimate is not)
-        age = self._age.age(est, t_tick)
+        age = self.pacer.age(est, t_tick)
         s = est.extrapolated(t_tick, cfg.extrapolate_max, age=age)
         r, f = chunk.ref[k:k + 1], chunk.task_k[k:k + 1]
         if age > cfg.coast_after and ctl.xh is not None:
             # a sample this old (telemetry stalled, or delivered in a burst after a stall)
             # would read to the ESO as a disturbance of ~ m v / (age dt): coast on the model
             self.coasted += 1
+            self._coast_run += 1
             y = None
         else:
-            y = torch.as_tensor(s.y(), dtype=ctl.dtype)[None]
+            s_in = s if cfg.lead <= 0 else est.extrapolated(t_tick + cfg.lead, cfg.extrapolate_max + cfg.lead,
+                                                            age=age + cfg.lead)
+            y = torch.as_tensor(s_in.y(), dtype=ctl.dtype)[None]
+            if cfg.resync_after > 0 and self._coast_run * self.dt >= cfg.resync_after - 1e-9:
+                ctl.resync(y, torch.as_tensor(s_in.v, dtype=ctl.dtype)[None])
+                self.resynced += 1
+                log.info("px4: fresh estimate after %.0f ms of coasting: ESO states reset to it (disturbance "
+                         "estimates kept)", self._coast_run * self.dt * 1e3)
+            self._coast_run = 0
         u = ctl.step(y, r, f)
         gains = ctl.gains
         if not bool(torch.isfinite(u).all()):
@@ -421,20 +432,39 @@ class OffboardLoop:
             self.streamer.update(g[L.G_KR], g[L.G_KW])
         self.ticks += 1
         if record is not None:
-            tr = link.truth
-            tr = tr.extrapolated(t_tick, cfg.extrapolate_max) if tr is not None and now - tr.t_rx < 0.2 else None
+            tr = truth_at(link, cfg, now, t_tick)
             record["pos_est"].append(s.p)
             record["pos_true"].append(tr.p if tr is not None else np.full(3, np.nan))
             record["att_true"].append(tr.R.reshape(9) if tr is not None else np.full(9, np.nan))
             record["att_est"].append(s.R.reshape(9))
             record["gains"].append(gains[0].numpy().copy())
             record["u"].append(u[0].numpy().copy())
+            record["xh"].append(ctl.xh[0].numpy().copy())
+            record["t_sample"].append(np.array([est.t_vehicle, est.t_rx, now]))
 
 
 def send_every(setpoint_rate_hz: float, dt: float) -> int:
     """Ticks of ``dt`` s between two setpoints sent at ``setpoint_rate_hz`` (every tick when
     the rate is at or above the control rate ``1/dt``)."""
     return max(1, int(round(1.0 / (setpoint_rate_hz * dt))))
+
+
+def cannot_keep_up(cfg: OffboardConfig, dt: float):
+    """``TickPacer``'s ``on_late``: a controller starved of CPU flies worse than PX4's own: hand over."""
+    def on_late(n_late: int, n_window: int):
+        raise make_abort(CannotKeepUp, f"companion loop cannot keep up: {n_late} of the last {n_window} "
+                                       f"ticks late by more than {dt * 1e3:.0f} ms", cfg.on_divergence)
+    return on_late
+
+
+def truth_at(link: MavLink, cfg: OffboardConfig, now: float, t_tick: float):
+    """SIH's ground truth at the tick (None if none arrived in 0.2 s). PX4 sends
+    HIL_STATE_QUATERNION with ``time_usec = 0``, so it is extrapolated by its arrival on the
+    bridge clock: to the tick's instant when the bridge clock paces, else to ``now``."""
+    tr = link.truth
+    if tr is None or now - tr.t_rx >= 0.2:
+        return None
+    return tr.extrapolated(t_tick if cfg.pace == "bridge" else now, cfg.extrapolate_max)
 
 
 def check_link(link: MavLink, cfg: OffboardConfig, now: float):
@@ -492,7 +522,7 @@ def flight_statuses(done, aborted: Optional[Aborted]) -> list:
 
 
 def new_record() -> dict:
-    return {k: [] for k in ("pos_est", "pos_true", "att_true", "att_est", "gains", "u")}
+    return {k: [] for k in ("pos_est", "pos_true", "att_true", "att_est", "gains", "u", "xh", "t_sample")}
 
 
 def handover(new: OnlineController, old: Optional[OnlineController]) -> OnlineController:

@@ -16,16 +16,16 @@ and left by :class:`offboard.OffboardSession` with a position hold in place of i
 attitude setpoint.
 
 Per task tick (the tasks' ``dt``) the estimate and SIH's ground truth are logged exactly as
-the companion logs them (estimate extrapolated to the tick with :class:`telemetry.SampleAge`,
-truth extrapolated by its arrival time: PX4 sends ``time_usec = 0`` in HIL_STATE_QUATERNION),
-so the two RMSEs are comparable sample for sample. Late ticks are counted and an overloaded
+the companion logs them (ticks paced by the same ``pacing.TickPacer``, on the vehicle's clock by
+default; estimate extrapolated to the tick, truth by its arrival time: PX4 sends
+``time_usec = 0`` in HIL_STATE_QUATERNION), so the two RMSEs are comparable sample for
+sample. Late ticks are counted and an overloaded
 companion (over ``max_late_fraction`` of a second's ticks late) aborts as ``aborted:late_ticks``
 (the stock controller itself does not depend on the tick being on time, but the reference
 it is given does).
 """
 from __future__ import annotations
 
-import collections
 import logging
 import math
 
@@ -38,9 +38,9 @@ from metatune_torch.tasks import TaskBatch
 
 from .backend import PX4Backend
 from .link import LinkError
-from .offboard import (CannotKeepUp, Diverged, Interrupted, OffboardSession, abort_for, check_link,
-                       flight_statuses, make_abort, new_record, send_every)
-from .telemetry import SampleAge
+from .offboard import (Diverged, Interrupted, OffboardSession, abort_for, cannot_keep_up, check_link,
+                       flight_statuses, make_abort, new_record, send_every, truth_at)
+from .pacing import TickPacer
 
 log = logging.getLogger(__name__)
 
@@ -90,8 +90,16 @@ class StockPX4:
         if not setpoint_rate_hz >= 2.0:
             raise ValueError(f"setpoint_rate_hz must be >= 2 (PX4's offboard minimum), got {setpoint_rate_hz}")
         self.backend, self.setpoint_rate_hz = backend, float(setpoint_rate_hz)
-        self.ticks = self.overruns = self.stale = 0
-        self.late_s = []
+        self.ticks = self.stale = 0
+        self.pacer = None
+
+    @property
+    def overruns(self) -> int:
+        return 0 if self.pacer is None else self.pacer.overruns
+
+    @property
+    def late_s(self) -> list:
+        return [] if self.pacer is None else self.pacer.late_s
 
     @torch.no_grad()
     def fly(self, tasks: TaskBatch, vehicle=None) -> FlightLog:
@@ -110,8 +118,8 @@ class StockPX4:
             raise BackendError(f"px4: {e}") from None
         session = PositionHoldSession(link, cfg, vehicle or be.vehicle or SIH_QUADX)
         recs, done = [None] * B, [False] * B
-        self.ticks = self.overruns = self.stale = 0
-        self.late_s = []
+        self.ticks = self.stale = 0
+        self.pacer = None
         aborted, rates, truth = None, {}, False
         try:
             rates = self._configure_telemetry(link)
@@ -163,30 +171,19 @@ class StockPX4:
         return got
 
     def _fly_plan(self, link, plan, recs, done, dt: float, every: int):
-        cfg, clock = self.backend.cfg, link.clock
+        cfg = self.backend.cfg
         cos_tilt = math.cos(math.radians(cfg.max_tilt_deg))
-        window = collections.deque(maxlen=max(1, int(round(1.0 / dt))))
-        age_of = SampleAge()
+        # the companion's pacing (bridge or vehicle clock) and late-tick rules, so both fly the
+        # reference on the same time base
+        pacer = self.pacer = TickPacer(link, cfg, dt, cannot_keep_up(cfg, dt))
         last_t = None
-        t_next = clock.now()
         for chunk, i in plan:
             rec = None
             if i is not None:
                 rec = recs[i] = new_record()
             for k in range(chunk.n):
-                clock.sleep_until(t_next)
-                now = clock.now()
-                late = now - t_next
-                window.append(late > dt)
-                if late > dt:
-                    self.overruns += 1
-                    if late > 0.1:
-                        t_next = now
-                    if len(window) == window.maxlen and sum(window) > cfg.max_late_fraction * window.maxlen:
-                        raise make_abort(CannotKeepUp, f"companion loop cannot keep up: {sum(window)} of the last "
-                                                   f"{window.maxlen} ticks late by more than {dt * 1e3:.0f} ms",
-                                     cfg.on_divergence)
-                t_tick, t_next = t_next, t_next + dt
+                tick = pacer.wait()
+                now, t_tick = tick.now, tick.t_tick
                 est = check_link(link, cfg, now)
                 r = chunk.ref[k].numpy()
                 if k % every == 0:
@@ -194,19 +191,15 @@ class StockPX4:
                                               type_mask=TYPE_MASK_PVA_YAW)
                 self.stale += est.t_rx == last_t
                 last_t = est.t_rx
-                age_of.update(est)
-                s = est.extrapolated(t_tick, cfg.extrapolate_max, age=age_of.age(est, t_tick))
+                s = est.extrapolated(t_tick, cfg.extrapolate_max, age=pacer.age(est, t_tick))
                 err = float(np.linalg.norm(s.p - r[L.R_P]))
                 if err > cfg.max_pos_error:
                     raise make_abort(Diverged, f"position error {err:.2f} m > {cfg.max_pos_error} m", cfg.on_divergence)
                 if s.R[2, 2] < cos_tilt:
                     raise make_abort(Diverged, f"tilt beyond {cfg.max_tilt_deg} deg", cfg.on_divergence)
                 self.ticks += 1
-                self.late_s.append(clock.wall(max(late, 0.0)))
                 if rec is not None:
-                    tr = link.truth
-                    tr = tr.extrapolated(t_tick, cfg.extrapolate_max) if tr is not None and now - tr.t_rx < 0.2 \
-                        else None
+                    tr = truth_at(link, cfg, now, t_tick)
                     rec["pos_est"].append(s.p)
                     rec["pos_true"].append(tr.p if tr is not None else np.full(3, np.nan))
                     rec["att_true"].append(tr.R.reshape(9) if tr is not None else np.full(9, np.nan))

@@ -95,6 +95,11 @@ class SampleAge:
         while q[0][0] < sample.t_rx - self.window:
             q.popleft()
 
+    @property
+    def offset(self) -> float:
+        """Bridge minus vehicle clock by the fastest delivery of the window, s (0 before any)."""
+        return self._q[0][1] if self._q else 0.0
+
     def age(self, sample: "StateSample", t_now: float) -> float:
         """Seconds from the moment ``sample`` would have arrived with the shortest delay
         seen to ``t_now`` (``t_now − t_rx`` before any sample was accounted)."""

@@ -81,18 +81,20 @@ class _Link:
         self.sent += 1
 
 
-def _fly(coast_after, stall=(300, 312)):
+def _fly(coast_after, stall=(300, 312), jump=0.0, **cfg):
     """A 4 m/s circle on the evaluation plant (no noise, no latency), flown by the offboard
     loop's tick; the plant gets each tick's command. Every 10 ms an estimate arrives, except
-    for the ticks in ``stall`` (60 ms, a link or PX4 hiccup). Returns (loop, max |d̂_f| N over
-    the stall and the 0.1 s after it, max |d̂_f| N in the 0.5 s before it)."""
+    for the ticks in ``stall`` (60 ms, a link or PX4 hiccup); the estimates after it are
+    ``jump`` m north of the truth (what a coast's error looks like to the ESO: on PX4 SITL
+    15 cm after a 215 ms stall). ``cfg``: more OffboardConfig settings. Returns (loop, max
+    |d̂_f| N over the stall and the 0.1 s after it, max |d̂_f| N in the 0.5 s before it)."""
     art = Artefact(mode="adj_fixed", vehicle=SIH_QUADX, dt=DT, gains=torch.tensor(DEFAULT_GAINS))
     n = stall[1] + 40
     tasks = make_tasks(["circle_2d"], [4.0], [WindProfile()], n, dt=DT)
     plant = EvalPlant(SIH_QUADX, PlantParams(physics_dt=0.001, latency=0.0), 1)
     plant.reset(tasks.x0[:, :L.X_BODY_DIM])
     link = _Link()
-    loop = OffboardLoop(link, art, OffboardConfig(coast_after=coast_after), params=None)
+    loop = OffboardLoop(link, art, OffboardConfig(coast_after=coast_after, **cfg), params=None)
     loop.rate_gain = np.full(3, 0.4)
     chunk = leadin.Chunk(tasks.ref[0], tasks.task_features[0], None, "circle")
     ctl = OnlineController(art, 1)
@@ -102,7 +104,8 @@ def _fly(coast_after, stall=(300, 312)):
         t = k * DT
         if k % 2 == 0 and not (stall[0] <= k < stall[1]):
             x = plant.state[0].numpy()
-            link.estimate = _sample(t, t, x[0:3], x[3:6], x[6:15].reshape(3, 3), x[15:18])
+            p = x[0:3] + (np.array([jump, 0.0, 0.0]) if k >= stall[1] else 0.0)
+            link.estimate = _sample(t, t, p, x[3:6], x[6:15].reshape(3, 3), x[15:18])
         loop._tick(ctl, chunk, k, t, t, None)
         plant.step(ctl.u, zero, DT)
         dF.append(float(ctl.xh[0, L.XH_DF].abs().max()))
@@ -118,3 +121,65 @@ def test_the_eso_coasts_through_a_telemetry_stall():
     # corrected towards an extrapolated (then held) sample, the ESO reads the stall as a push;
     # coasting on its model, it keeps its estimate
     assert worst_held > 3 * before + 0.2 and worst < before + 0.1, (worst_held, worst, before)
+
+
+def test_a_long_stall_ends_in_a_resync_not_a_disturbance():
+    """After 0.2 s of coasting (PX4 SITL: 43 ticks, 15 cm of coast error), correcting the ESO
+    towards the fresh sample read the error as a push (d̂_f 0.6 -> 7.7 N in 40 ms, then a
+    1.5 m excursion); with ``resync_after`` its states are put on the sample instead."""
+    stall = (300, 340)
+    plain, worst_plain, before = _fly(0.025, stall, jump=0.15, resync_after=0.0)
+    resync, worst, before_r = _fly(0.025, stall, jump=0.15)           # default resync_after 0.05 s
+    assert plain.resynced == 0 and resync.resynced == 1
+    assert before_r == pytest.approx(before, abs=1e-12)
+    assert worst_plain > before + 2.0 and worst < before + 0.3, (worst_plain, worst, before)
+    # a coast shorter than resync_after is corrected as before (the 60 ms stall of the test above)
+    short, _, _ = _fly(0.025, (300, 312), jump=0.0)
+    assert short.coasted > 0 and short.resynced == 0
+
+
+def test_resync_puts_the_states_on_the_sample_and_skips_one_update():
+    art = Artefact(mode="adj_fixed", vehicle=SIH_QUADX, dt=DT, gains=torch.tensor(DEFAULT_GAINS))
+    tasks = make_tasks(["circle_2d"], [3.0], [WindProfile()], 10, dt=DT)
+    r, f = tasks.ref[:, 0], tasks.task_features[:, 0]
+    x = tasks.x0[:, :L.X_BODY_DIM]
+    y = torch.cat((x[:, 0:3], x[:, 6:15], x[:, 15:18]), -1)
+    for engine in ("torch", "numpy"):
+        ctl = OnlineController(art, 1, engine=engine)
+        with pytest.raises(ValueError, match="running observer"):
+            ctl.resync(y, x[:, 3:6])
+        ctl.step(y, r, f)
+        ctl.step(y, r, f)
+        xh0 = ctl.xh.clone()
+        y2 = y.clone()
+        y2[:, L.Y_P] += torch.tensor([0.1, -0.2, 0.05], dtype=y.dtype)
+        v2 = x[:, 3:6] + 0.5
+        ctl.resync(y2, v2)
+        u = ctl.step(y2, r, f)
+        xh = ctl.xh
+        torch.testing.assert_close(xh[:, L.XH_P], y2[:, L.Y_P], rtol=0, atol=0)
+        torch.testing.assert_close(xh[:, L.XH_V], v2, rtol=0, atol=0)
+        torch.testing.assert_close(xh[:, L.XH_R], y2[:, L.Y_R], rtol=0, atol=0)
+        for part in (L.XH_DF, L.XH_DT, L.XH_U):   # estimates of the disturbance and wrench kept
+            torch.testing.assert_close(xh[:, part], xh0[:, part], rtol=0, atol=0)
+        torch.testing.assert_close(u, ctl.controller.step(xh, r, ctl.gains[:, L.G_THETA]), rtol=1e-12, atol=1e-12)
+        ctl.step(y2, r, f)                       # and the update is back on the tick after
+        assert not torch.equal(ctl.xh[:, L.XH_DF], xh0[:, L.XH_DF]), engine
+
+
+def test_lead_extrapolates_what_the_eso_gets_not_what_is_logged():
+    art = Artefact(mode="adj_fixed", vehicle=SIH_QUADX, dt=DT, gains=torch.tensor(DEFAULT_GAINS))
+    tasks = make_tasks(["circle_2d"], [2.0], [WindProfile()], 10, dt=DT)
+    chunk = leadin.Chunk(tasks.ref[0], tasks.task_features[0], None, "circle")
+    got = {}
+    for lead in (0.0, 0.01):
+        link = _Link()
+        loop = OffboardLoop(link, art, OffboardConfig(lead=lead), params=None)
+        loop.rate_gain = np.full(3, 0.4)
+        ctl = OnlineController(art, 1)
+        rec = {k: [] for k in ("pos_est", "pos_true", "att_true", "att_est", "gains", "u", "xh", "t_sample")}
+        link.estimate = _sample(0.0, 0.0, p=(0.0, 2.0, -2.0), v=(2.0, 0.0, 0.0))
+        loop._tick(ctl, chunk, 0, 0.0, 0.0, rec)
+        got[lead] = (rec["pos_est"][0].copy(), ctl.xh[0, L.XH_P].numpy().copy())
+    assert got[0.01][0] == pytest.approx(got[0.0][0], abs=1e-15)       # the log: the tick's instant
+    assert got[0.01][1][0] - got[0.0][1][0] == pytest.approx(0.02, abs=1e-12)  # the ESO: 10 ms ahead at 2 m/s
