@@ -24,8 +24,9 @@ where that method has an ok flight; nan for none); ratio: the same means over th
 both have one; aborts: task flights of either method that did not end ok
 (``crash`` included); late_frac: the companion loop's late ticks / ticks, mean over its flights;
 ratio_<v>ms: the ratio over the kinds flown at speed v. Each cell's row also gives the peak
-collective thrust and tilt its reference asks for (``reference.flatness_thrust``), against the
-rotors' 4 · max_rotor_thrust.
+collective thrust and tilt its reference asks for (``reference.flatness_thrust``, with the
+vehicle's known linear drag), against the rotors' 4 · max_rotor_thrust. ``--logs DIR`` keeps
+every flight's per-tick log; ``--methods ours`` flies the companion alone (no ratio).
 
 Run::
 
@@ -179,7 +180,9 @@ def _bench(args, sitl) -> int:
 def _save_log(folder: str, n: int, method: str, rep: int, idx, cells, fl) -> None:
     """One flight's per-tick log as ``<folder>/flight<n>_<method>.npz`` (t s; pos, pos_est,
     pos_ref (B, N, 3) m world NED; gains (B, N, 18) where the loop records them; the companion's
-    u (B, N, 4) N, N·m, ESO state xh (B, N, 28) and att_est (B, N, 9); cells as "kind speed"), written to a temporary name and renamed so a killed run leaves no half file."""
+    u (B, N, 4) N, N·m, ESO state xh (B, N, 28), att_est (B, N, 9) and t_sample (B, N, 3): the
+    estimate's vehicle time, its arrival and the tick's start, s; cells as "kind speed"),
+    written to a temporary name and renamed so a killed run leaves no half file."""
     os.makedirs(folder, exist_ok=True)
     arrays = {"t": fl.t.numpy(), "pos": fl.pos.numpy(), "pos_ref": fl.pos_ref.numpy(),
               "cells": [f"{cells[c][2]} {cells[c][0]:g}" for c in idx], "repeat": rep}
@@ -209,14 +212,16 @@ def _kv(text: str):
 
 def _reach(tasks, vehicle) -> list:
     """Per task: ``(peak collective thrust N, peak tilt deg)`` the reference asks for with the
-    vehicle's mass and gravity alone (no drag), against ``4 max_rotor_thrust`` — a cell above
-    the rotors' range cannot be tracked by any controller (and leaves no torque to steer)."""
+    vehicle's mass, gravity and known linear drag (SIH_KDV), against ``4 max_rotor_thrust`` —
+    a cell above the rotors' range cannot be tracked by any controller (and leaves no torque
+    to steer)."""
     from metatune_torch import layout as L
     from metatune_torch.reference import flatness_thrust
-    a = tasks.ref[..., L.R_A].double()
-    f = flatness_thrust(a, vehicle.mass, vehicle.gravity)[..., 0]
-    # tilt of the thrust direction g e3 − a from the world's vertical
-    tilt = torch.rad2deg(torch.acos(((vehicle.gravity - a[..., 2]) * vehicle.mass / f).clamp(-1.0, 1.0)))
+    a, v = tasks.ref[..., L.R_A].double(), tasks.ref[..., L.R_V].double()
+    f = flatness_thrust(a, vehicle.mass, vehicle.gravity, v=v, drag=vehicle.drag)[..., 0]
+    # tilt of the thrust vector from the world's vertical (its e3 part is m (g − a_z) − c_v v_z)
+    fz = vehicle.mass * (vehicle.gravity - a[..., 2]) - vehicle.drag * v[..., 2]
+    tilt = torch.rad2deg(torch.acos((fz / f).clamp(-1.0, 1.0)))
     return [(float(f[i].max()), float(tilt[i].max())) for i in range(tasks.batch)]
 
 

@@ -46,10 +46,15 @@ def flat_reference(traj: TrajectorySamples, gravity: float = 9.81) -> torch.Tens
     return torch.cat((traj.pos, traj.vel, acc, y0[..., None], W, dW, R.reshape(B, N, 9)), dim=-1)
 
 
-def flatness_thrust(a: torch.Tensor, mass: float, gravity: float = 9.81) -> torch.Tensor:
-    """Collective thrust ``m |g e3 − a|`` (N, shape (..., 1)) that holds the world-NED
-    acceleration ``a`` (..., 3) with no drag: what a reference asks of the rotors."""
-    return mass * (a.new_tensor((0.0, 0.0, gravity)) - a).norm(dim=-1, keepdim=True)
+def flatness_thrust(a: torch.Tensor, mass: float, gravity: float = 9.81, v: torch.Tensor = None,
+                    drag: float = 0.0) -> torch.Tensor:
+    """Collective thrust ``|m (g e3 − a) − c_v v|`` (N, shape (..., 1)) that holds the world-NED
+    acceleration ``a`` (..., 3) at velocity ``v`` (m/s) against a linear drag ``c_v = drag``
+    (N/(m/s); none by default): what a reference asks of the rotors."""
+    F = mass * (a.new_tensor((0.0, 0.0, gravity)) - a)
+    if v is not None and drag:
+        F = F - drag * v
+    return F.norm(dim=-1, keepdim=True)
 
 
 def initial_estimate(p, v, R, W, a, mass: float, gravity: float = 9.81) -> torch.Tensor:
