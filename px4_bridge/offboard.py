@@ -77,9 +77,6 @@ class OffboardConfig:
                                       # bridge's clock (see pacing.py)
     pace_ahead_max: float = 0.02      # s, pace "vehicle": how far past the newest estimate's time a tick
                                       # may run before the loop waits for a newer one
-    lead: float = 0.0                 # s: the estimate given to the ESO is extrapolated this far past the
-                                      # tick (the delay from the tick to PX4's rate loop acting on its
-                                      # command); logs and safety checks keep the tick's own instant
     prestream_s: float = 0.5          # s of setpoints before asking for OFFBOARD
     command_timeout: float = 0.5      # s per COMMAND_LONG try
     command_retries: int = 3
@@ -400,11 +397,9 @@ class OffboardLoop:
             self._coast_run += 1
             y = None
         else:
-            s_in = s if cfg.lead <= 0 else est.extrapolated(t_tick + cfg.lead, cfg.extrapolate_max + cfg.lead,
-                                                            age=age + cfg.lead)
-            y = torch.as_tensor(s_in.y(), dtype=ctl.dtype)[None]
+            y = torch.as_tensor(s.y(), dtype=ctl.dtype)[None]
             if cfg.resync_after > 0 and self._coast_run * self.dt >= cfg.resync_after - 1e-9:
-                ctl.resync(y, torch.as_tensor(s_in.v, dtype=ctl.dtype)[None])
+                ctl.resync(y, torch.as_tensor(s.v, dtype=ctl.dtype)[None])
                 self.resynced += 1
                 log.info("px4: fresh estimate after %.0f ms of coasting: ESO states reset to it (disturbance "
                          "estimates kept)", self._coast_run * self.dt * 1e3)

@@ -166,20 +166,3 @@ def test_resync_puts_the_states_on_the_sample_and_skips_one_update():
         ctl.step(y2, r, f)                       # and the update is back on the tick after
         assert not torch.equal(ctl.xh[:, L.XH_DF], xh0[:, L.XH_DF]), engine
 
-
-def test_lead_extrapolates_what_the_eso_gets_not_what_is_logged():
-    art = Artefact(mode="adj_fixed", vehicle=SIH_QUADX, dt=DT, gains=torch.tensor(DEFAULT_GAINS))
-    tasks = make_tasks(["circle_2d"], [2.0], [WindProfile()], 10, dt=DT)
-    chunk = leadin.Chunk(tasks.ref[0], tasks.task_features[0], None, "circle")
-    got = {}
-    for lead in (0.0, 0.01):
-        link = _Link()
-        loop = OffboardLoop(link, art, OffboardConfig(lead=lead), params=None)
-        loop.rate_gain = np.full(3, 0.4)
-        ctl = OnlineController(art, 1)
-        rec = {k: [] for k in ("pos_est", "pos_true", "att_true", "att_est", "gains", "u", "xh", "t_sample")}
-        link.estimate = _sample(0.0, 0.0, p=(0.0, 2.0, -2.0), v=(2.0, 0.0, 0.0))
-        loop._tick(ctl, chunk, 0, 0.0, 0.0, rec)
-        got[lead] = (rec["pos_est"][0].copy(), ctl.xh[0, L.XH_P].numpy().copy())
-    assert got[0.01][0] == pytest.approx(got[0.0][0], abs=1e-15)       # the log: the tick's instant
-    assert got[0.01][1][0] - got[0.0][1][0] == pytest.approx(0.02, abs=1e-12)  # the ESO: 10 ms ahead at 2 m/s
