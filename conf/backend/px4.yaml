@@ -23,6 +23,11 @@ backend:
   telemetry_timeout: 0.25         # s without a new estimate -> AUTO.LAND
   coast_after: 0.025              # s: an estimate older than this (PX4's timestamps) is not used,
                                   # the ESO coasts on its model (offboard.OffboardConfig)
+  resync_after: 0.05              # s: after a coast this long the fresh estimate resets the ESO's
+                                  # kinematic states (disturbance estimates kept); 0 = never
+  pace: vehicle                   # vehicle: ticks follow PX4's clock read from its estimates (a lockstep
+                                  # SITL stops it when starved of CPU); bridge: this host's clock (pacing.py)
+  pace_ahead_max: 0.02            # s a tick may run past the newest estimate's time before the loop waits
   heartbeat_timeout: 3.0          # s without HEARTBEAT -> AUTO.LAND
   max_pos_error: 4.0              # m from the reference -> divergence -> AUTO.LOITER, then AUTO.LAND
   max_tilt_deg: 75.0              # deg -> divergence
