@@ -4,6 +4,8 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import subprocess
+import sys
 import time
 from contextlib import contextmanager
 
@@ -24,6 +26,28 @@ def linked(peer, port: int, timeout: float = 5.0):
     finally:
         link.close()
         peer.stop()
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def peer_process(*args: str, stderr=subprocess.PIPE) -> tuple:
+    """``(port, Popen)``: ``python -m px4_bridge.peer`` in its own process (own GIL and CPU,
+    like PX4), sending to a free UDP ``port`` on 127.0.0.1; ``args`` are more peer options."""
+    port = free_udp_port()
+    cmd = [sys.executable, "-m", "px4_bridge.peer", "--remote-port", str(port), "--local-port", str(free_udp_port()),
+           *args]
+    return port, subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=stderr, text=True)
+
+
+def stop_process(proc, timeout: float = 5.0):
+    """Terminate ``proc``, then kill it if it does not exit within ``timeout`` s."""
+    proc.terminate()
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout)
 
 
 def free_udp_port() -> int:

@@ -5,8 +5,6 @@ closed-loop circle flown through PX4Backend with a position RMSE bound."""
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 import threading
 import time
 
@@ -26,7 +24,7 @@ from px4_bridge.convert import yaw_from_R
 from px4_bridge.offboard import Diverged, OffboardConfig, OffboardLoop, OffboardSession, TelemetryLost
 from px4_bridge.params import ParamClient
 from px4_bridge.peer import Px4Peer
-from px4_bridge.testing import calibrated_time_scale, free_udp_port, linked
+from px4_bridge.testing import calibrated_time_scale, free_udp_port, linked, peer_process, stop_process
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAST = {"COM_DISARM_LAND": 0.3, "MPC_LAND_SPEED": 1.5}  # quicker touchdown and disarm for tests
@@ -189,39 +187,28 @@ def test_hydra_backend_config_takes_the_url_from_the_px4_block():
     assert backend.cfg.mode in ("rates", "attitude")
 
 
-def _peer_process(scale):
-    """A PX4-like peer in its own process (own GIL and CPU, like PX4) on time scale ``scale``."""
-    port = free_udp_port()
-    cmd = [sys.executable, "-m", "px4_bridge.peer", "--remote-port", str(port), "--local-port", str(free_udp_port()),
-           "--rate", "125", "--time-scale", str(scale), "--boot-delay", "0.3", "--duration", "60",
-           "--est-bias", "0.05", "-0.03", "0.0"] + [a for k, v in FAST.items() for a in ("--param", f"{k}={v}")]
-    return port, subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+def _peer_process(scale, *extra):
+    """A PX4-like peer in its own process on time scale ``scale`` (``extra``: more options)."""
+    return peer_process("--rate", "125", "--time-scale", str(scale), "--boot-delay", "0.3", "--duration", "60",
+                        "--est-bias", "0.05", "-0.03", "0.0", *[a for k, v in FAST.items() for a in ("--param", f"{k}={v}")],
+                        *extra)
 
 
-def _stop(proc):
-    proc.terminate()
-    try:
-        proc.wait(5)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(5)
-
-
-def test_closed_loop_circle_through_px4_backend(tmp_path):
-    """The flight's deadlines are in vehicle time, and vehicle time is slowed down until the
-    machine keeps the schedule: the first try runs at the time scale measured now
-    (``testing.calibrated_time_scale``); a try the bridge itself reports as not kept up
-    (``aborted:late_ticks``, ``aborted:link`` from telemetry starved past its timeout, or over
-    30 % of its ticks late) is the machine's doing, not the controller's, and is flown again at
-    half the scale (at most 3 tries; a crash is never retried). The tracking assertions apply
-    to a flight that kept its schedule, so they do not depend on the load."""
+def _fly_slowing_down(tmp_path, tasks, peer_args=(), **backend_kw):
+    """Fly ``tasks`` on a peer process. The flight's deadlines are in vehicle time, and vehicle
+    time is slowed down until the machine keeps the schedule: the first try runs at the time
+    scale measured now (``testing.calibrated_time_scale``); a try the bridge itself reports as
+    not kept up (``aborted:late_ticks``, ``aborted:link`` from telemetry starved past its
+    timeout, or over 30 % of its ticks late) is the machine's doing, not the controller's, and
+    is flown again at half the scale (at most 3 tries; a crash is never retried). Returns
+    ``(log, tries)``; the PX4 parameters are checked restored after each try."""
     scale = calibrated_time_scale()
-    tasks = make_tasks(["circle_2d"], [2.0], [WindProfile()], 500, dt=0.01, altitude=1.0, size=2.0)
     tries = []
     for _ in range(3):
-        port, proc = _peer_process(scale)
+        port, proc = _peer_process(scale, *peer_args)
         backend = PX4Backend(url=f"udpin:127.0.0.1:{port}", time_scale=scale, connect_timeout=40.0 * scale,
-                             settle_s=0.3, prestream_s=0.3, mode="rates", originals_file=str(tmp_path / "o.json"))
+                             settle_s=0.3, prestream_s=0.3, mode="rates", originals_file=str(tmp_path / "o.json"),
+                             **backend_kw)
         try:
             log = backend.fly(_artefact(), tasks)
             link = backend.link
@@ -231,17 +218,25 @@ def test_closed_loop_circle_through_px4_backend(tmp_path):
         finally:
             backend.close()
             alive = proc.poll() is None
-            _stop(proc)
+            stop_process(proc)
         assert alive, proc.stderr.read() if proc.stderr else ""
         info = log.info
         tries.append((scale, log.status[0], info["aborted"], info["overruns"], info["ticks"]))
         # an aborted flight (late ticks, or telemetry starved past its timeout against this
         # local peer) is the machine's doing, not the controller's: fly again, slower
         if not log.status[0].startswith("aborted:") and info["overruns"] < 0.3 * info["ticks"]:
-            break
+            return log, tries
         scale /= 2.0
-    else:
-        pytest.fail(f"the machine did not keep the companion loop's schedule at any time scale: {tries}")
+    pytest.fail(f"the machine did not keep the companion loop's schedule at any time scale: {tries}")
+
+
+def test_closed_loop_circle_through_px4_backend(tmp_path):
+    """A 2 m/s circle, rates mode, flown through PX4Backend on the peer in its own process
+    (``_fly_slowing_down``); the tracking assertions apply to a flight that kept its
+    schedule, so they do not depend on the load."""
+    tasks = make_tasks(["circle_2d"], [2.0], [WindProfile()], 500, dt=0.01, altitude=1.0, size=2.0)
+    log, tries = _fly_slowing_down(tmp_path, tasks)
+    info = log.info
     assert log.status == ["ok"] and not bool(log.crashed[0]) and info["aborted"] is None, tries
     assert info["truth_source"] == "hil_state_quaternion"
     assert info["mc_params"]["MC_YAW_TQ_CUTOFF"] == 0.0  # flown without PX4's yaw torque filter
@@ -253,6 +248,22 @@ def test_closed_loop_circle_through_px4_backend(tmp_path):
     assert torch.isfinite(log.pos).all() and log.gains.shape == (1, 500, 18)
     assert np.allclose(log.gains[0, :, 6:9].numpy(), np.asarray(DEFAULT_GAINS[6:9]))
     assert not (tmp_path / "o.json").exists()  # every parameter given back
+
+
+def test_clock_stops_are_waited_out_not_coasted_through(tmp_path):
+    """The peer's clock stands still for 0.12 s every 1.5 s of vehicle time, as PX4 SITL's
+    lockstep clock did when starved of CPU. Paced by the vehicle's clock (the default), the
+    companion waits each stop out: no tick ever coasts and no resync is needed. Paced by the
+    bridge's clock it runs on: the estimate goes stale, the ESO coasts and is resynced."""
+    tasks = make_tasks(["circle_2d"], [2.0], [WindProfile()], 500, dt=0.01, altitude=1.0, size=2.0)
+    stops = [a for t in np.arange(2.0, 40.0, 1.5) for a in ("--clock-stop", f"{t:.2f}", "0.12")]
+    log, tries = _fly_slowing_down(tmp_path, tasks, stops)
+    info = log.info
+    assert log.status == ["ok"], tries
+    assert info["coasted_ticks"] == 0 and info["resyncs"] == 0, (info["coasted_ticks"], tries)
+    assert info["rmse_est"][0] < 0.4, (info["rmse_est"], tries)
+    log_b, tries_b = _fly_slowing_down(tmp_path, tasks, stops, pace="bridge")
+    assert log_b.info["coasted_ticks"] > 0 and log_b.info["resyncs"] > 0, tries_b
 
 
 def test_first_gains_of_a_policy_artefact():

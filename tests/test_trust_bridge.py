@@ -32,8 +32,7 @@ from px4_bridge.offboard import (CannotKeepUp, Diverged, Interrupted, LeftOffboa
                                  TelemetryLost, status_of)
 from px4_bridge.params import OriginalsStore, ParamClient, mc_gains, mode_params, read_originals
 from px4_bridge.peer import Px4Peer
-from px4_bridge.testing import free_udp_port
-from test_px4_offboard import _stop
+from px4_bridge.testing import free_udp_port, peer_process, stop_process
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAST = {"COM_DISARM_LAND": 0.3, "MPC_LAND_SPEED": 1.5}
@@ -275,11 +274,8 @@ def _tasks(n_tasks, steps=150):
 @pytest.fixture
 def peer_proc():
     """The peer in its own process, so that it can be frozen (SIGSTOP) like a hung PX4."""
-    port = free_udp_port()
-    cmd = [sys.executable, "-m", "px4_bridge.peer", "--remote-port", str(port), "--local-port", str(free_udp_port()),
-           "--rate", "125", "--boot-delay", "0.3", "--duration", "120"] + \
-        [a for k, v in FAST.items() for a in ("--param", f"{k}={v}")]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    port, proc = peer_process("--rate", "125", "--boot-delay", "0.3", "--duration", "120",
+                              *[a for k, v in FAST.items() for a in ("--param", f"{k}={v}")], stderr=subprocess.DEVNULL)
     try:
         yield port, proc
     finally:
@@ -287,7 +283,7 @@ def peer_proc():
             os.kill(proc.pid, signal.SIGCONT)
         except ProcessLookupError:
             pass
-        _stop(proc)
+        stop_process(proc)
 
 
 def test_a_frozen_peer_gets_its_parameters_back_and_it_is_logged(peer_proc, tmp_path, monkeypatch, caplog):

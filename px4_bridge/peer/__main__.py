@@ -23,6 +23,9 @@ def main(argv=None):
     ap.add_argument("--est-bias", type=float, nargs=3, default=(0.0, 0.0, 0.0), help="estimate position bias, m NED")
     ap.add_argument("--duration", type=float, default=None, help="stop after this many vehicle seconds")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="initial parameter value")
+    ap.add_argument("--clock-stop", action="append", nargs=2, type=float, default=[], metavar=("T", "D"),
+                    help="at vehicle time T s stand still for D wall s, clock and telemetry included "
+                         "(a lockstep SITL starved of CPU; repeatable)")
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -34,7 +37,7 @@ def main(argv=None):
         ap.error("--param takes NAME=VALUE")
     peer = Px4Peer(a.remote_port, a.local_port, time_scale=a.time_scale, rate_hz=a.rate, loss=a.loss, delay=a.delay,
                    jitter=a.jitter, seed=a.seed, boot_delay=a.boot_delay, est_bias=tuple(a.est_bias),
-                   params=params, duration=a.duration)
+                   params=params, duration=a.duration, clock_stops=[tuple(x) for x in a.clock_stop])
     try:
         peer.run()
     except KeyboardInterrupt:

@@ -24,6 +24,9 @@ It speaks the subset of DESIGN.md §8 over real UDP on 127.0.0.1 only (``link.py
   messages/s of ~29 types (``telemetry.PX4_STREAMS``);
 * PX4's yaw-torque low-pass (``MC_YAW_TQ_CUTOFF``, 2 Hz by default) on the rate
   controller's output (``control.RateControl``), in every mode;
+* optionally the clock stops of a lockstep SITL starved of CPU (``clock_stops``: at each
+  given vehicle time the whole vehicle, its clock and its telemetry stand still for the given
+  wall time, as PX4 SITL SIH did for 70–110 ms at a time on a 2-core host);
 
 Messages are built in ``telemetry.py``. The vehicle: ``plant.GroundedPlant`` (the
 evaluation plant on a flat ground) flown by
@@ -71,7 +74,7 @@ class Px4Peer:
                  jitter: float = 0.0, seed: int = 0, boot_delay: float = 0.0, start_position=(0.0, 0.0, 0.0),
                  start_yaw: float = 0.0, home=SIH_HOME, est_noise=(0.01, 0.002, 0.005, 0.01), est_bias=(0.0, 0.0, 0.0),
                  gyro_noise: float = 0.003, params: Optional[dict] = None, plant_params=None,
-                 duration: Optional[float] = None, px4_streams: bool = True):
+                 duration: Optional[float] = None, px4_streams: bool = True, clock_stops=()):
         if not 20.0 <= rate_hz <= 2000.0:
             raise ValueError(f"rate_hz must be in [20, 2000] Hz, got {rate_hz}")
         if start_position[2] != 0.0:
@@ -80,6 +83,9 @@ class Px4Peer:
         self.vehicle, self.dt, self.clock = vehicle, 1.0 / rate_hz, Clock(time_scale)
         self.faults = dict(loss=loss, delay=delay, jitter=jitter, seed=seed)
         self.boot_delay, self.duration = boot_delay, duration
+        self.clock_stops = sorted((float(t), float(d)) for t, d in clock_stops)
+        if any(t < 0 or not 0 < d <= 5.0 for t, d in self.clock_stops):
+            raise ValueError(f"clock_stops: (vehicle time >= 0 s, wall duration in (0, 5] s) pairs, got {clock_stops}")
         self.px4_streams = bool(px4_streams)
         self.start_position, self.start_yaw = np.asarray(start_position, dtype=np.float64), float(start_yaw)
         self.home = LocalProjection(*home)
@@ -109,7 +115,7 @@ class Px4Peer:
         self.ground_time, self.airborne_since_arm, self.arm_time = 0.0, False, 0.0
         self.landed = True
         self.target = (np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), 0.0, 0)
-        self.events, self.overruns = [], 0
+        self.events, self.overruns, self.stops_done = [], 0, 0
         self.history = []        # (t, what): first setpoint, mode changes, arming, in order
         self.gcs_heartbeats = 0
         self.type_masks = {}     # SET_ATTITUDE_TARGET type_mask -> messages received
@@ -178,6 +184,7 @@ class Px4Peer:
     def _loop(self):
         dt, clock, ep = self.dt, self.clock, self.ep
         t0, k, est_every = clock.now(), 0, max(1, int(round(EST_PERIOD / dt)))
+        stops = list(self.clock_stops)
         try:
             while not self._stop.is_set():
                 t = self.t = k * dt
@@ -196,6 +203,13 @@ class Px4Peer:
                     log.info("peer: duration %.1f s reached", self.duration)
                     break
                 k += 1
+                if stops and k * dt >= stops[0][0]:
+                    # a lockstep SITL starved of CPU: its clock, physics, estimator and I/O all
+                    # stand still; the companion's messages wait in the socket
+                    pause = stops.pop(0)[1]
+                    clock.sleep(pause)
+                    t0 += pause
+                    self.stops_done += 1
                 late = clock.now() - (t0 + k * dt)
                 if late > 0.1:  # cannot keep up: let vehicle time fall behind rather than burst
                     self.overruns += 1
