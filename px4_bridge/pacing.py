@@ -52,8 +52,6 @@ class TickPacer:
     cannot keep up."""
 
     def __init__(self, link, cfg, dt: float, on_late):
-        if cfg.pace not in PACES:
-            raise ValueError(f"offboard.pace must be one of {PACES}, got {cfg.pace!r}")
         self.link, self.cfg, self.dt, self.on_late = link, cfg, float(dt), on_late
         self.ages = SampleAge()
         self.t_next = None
@@ -72,7 +70,10 @@ class TickPacer:
     def wait(self) -> Tick:
         """Sleep until the next tick is due and return it (raises through ``on_late``)."""
         clock = self.link.clock
-        if self.cfg.pace == "vehicle" and self.link.estimate is not None:
+        if self.cfg.pace == "vehicle":
+            if self.link.estimate is None:   # no vehicle clock to read: the tick's link check reports it
+                now = clock.now()
+                return Tick(now, now, 0.0)
             now, t_tick, late = self._wait_vehicle(clock)
         else:
             if self.t_next is None:

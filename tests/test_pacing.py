@@ -97,3 +97,25 @@ def test_late_ticks_are_counted_and_abort_when_most_are_late():
     assert pacer.overruns > 100
     with pytest.raises(ValueError, match="offboard.pace"):
         OffboardConfig(pace="wall")
+
+
+def test_no_estimate_yet_leaves_the_vehicle_schedule_alone():
+    """Without any estimate there is no vehicle clock: the tick comes back at once (its link
+    check then reports the missing telemetry) and the schedule is not started on the bridge's
+    clock, which would mix the two time bases."""
+    class Silent(_Vehicle):
+        live = False
+
+        @property
+        def estimate(self):
+            return _Vehicle.estimate.fget(self) if self.live else None
+
+    veh = Silent()
+    pacer = TickPacer(veh, OffboardConfig(pace="vehicle"), DT, cannot_keep_up(OffboardConfig(), DT))
+    tick = pacer.wait()
+    assert tick.late == 0.0 and pacer.t_next is None
+    veh.clock.sleep(0.5)
+    veh.live = True
+    first = pacer.wait()                          # with estimates: the vehicle's clock
+    assert first.t_tick <= veh.vehicle_time(veh.clock.t) + OffboardConfig().pace_ahead_max
+    assert first.t_tick > 0.4
