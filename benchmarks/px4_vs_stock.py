@@ -315,7 +315,8 @@ def main(argv=None) -> int:
                     help="with --px4: restart a SITL that stopped answering this many times (default 3)")
     ap.add_argument("--json", default=None, help="also write every figure to this JSON file")
     ap.add_argument("--logs", default=None, metavar="DIR",
-                    help="also save each flight's per-tick log (positions, estimate, reference, gains) as DIR/flight<n>_<method>.npz")
+                    help="also save each flight's per-tick log (truth, estimate, reference, gains; the companion's "
+                         "command, ESO state and sample times) as DIR/flight<n>_<method>.npz")
     ap.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS),
                     help="which to fly (default both; one alone gives no ratio)")
     ap.add_argument("--threads", type=int, default=1)

@@ -24,7 +24,7 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=None, help="stop after this many vehicle seconds")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="initial parameter value")
     ap.add_argument("--clock-stop", action="append", nargs=2, type=float, default=[], metavar=("T", "D"),
-                    help="at vehicle time T s stand still for D wall s, clock and telemetry included "
+                    help="at vehicle time T s stand still for D s (wall s at time scale 1), clock and telemetry included "
                          "(a lockstep SITL starved of CPU; repeatable)")
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)

@@ -26,7 +26,8 @@ It speaks the subset of DESIGN.md §8 over real UDP on 127.0.0.1 only (``link.py
   controller's output (``control.RateControl``), in every mode;
 * optionally the clock stops of a lockstep SITL starved of CPU (``clock_stops``: at each
   given vehicle time the whole vehicle, its clock and its telemetry stand still for the given
-  wall time, as PX4 SITL SIH did for 70–110 ms at a time on a 2-core host);
+  seconds of the peer's ``Clock`` (wall seconds at time scale 1), as PX4 SITL SIH did for
+  70–110 ms at a time on a 2-core host);
 
 Messages are built in ``telemetry.py``. The vehicle: ``plant.GroundedPlant`` (the
 evaluation plant on a flat ground) flown by
@@ -85,7 +86,7 @@ class Px4Peer:
         self.boot_delay, self.duration = boot_delay, duration
         self.clock_stops = sorted((float(t), float(d)) for t, d in clock_stops)
         if any(t < 0 or not 0 < d <= 5.0 for t, d in self.clock_stops):
-            raise ValueError(f"clock_stops: (vehicle time >= 0 s, wall duration in (0, 5] s) pairs, got {clock_stops}")
+            raise ValueError(f"clock_stops: (vehicle time >= 0 s, duration in (0, 5] s) pairs, got {clock_stops}")
         self.px4_streams = bool(px4_streams)
         self.start_position, self.start_yaw = np.asarray(start_position, dtype=np.float64), float(start_yaw)
         self.home = LocalProjection(*home)
@@ -115,7 +116,7 @@ class Px4Peer:
         self.ground_time, self.airborne_since_arm, self.arm_time = 0.0, False, 0.0
         self.landed = True
         self.target = (np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), 0.0, 0)
-        self.events, self.overruns, self.stops_done = [], 0, 0
+        self.events, self.overruns = [], 0
         self.history = []        # (t, what): first setpoint, mode changes, arming, in order
         self.gcs_heartbeats = 0
         self.type_masks = {}     # SET_ATTITUDE_TARGET type_mask -> messages received
@@ -209,7 +210,6 @@ class Px4Peer:
                     pause = stops.pop(0)[1]
                     clock.sleep(pause)
                     t0 += pause
-                    self.stops_done += 1
                 late = clock.now() - (t0 + k * dt)
                 if late > 0.1:  # cannot keep up: let vehicle time fall behind rather than burst
                     self.overruns += 1
