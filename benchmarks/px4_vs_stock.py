@@ -30,9 +30,9 @@ every flight's per-tick log; ``--methods ours`` flies the companion alone (no ra
 
 Run::
 
-    python benchmarks/px4_vs_stock.py --px4 /work/px4/PX4 --repeats 3
-    python benchmarks/px4_vs_stock.py --px4 /work/px4/PX4 --speed-factor 0.5   # slow motion (lockstep)
-    python benchmarks/px4_vs_stock.py --px4 /work/px4/PX4 --instance 1   # PX4 instance 1 (UDP 14541): beside another SITL
+    python benchmarks/px4_vs_stock.py --px4 <PX4 checkout> --repeats 3
+    python benchmarks/px4_vs_stock.py --px4 <PX4 checkout> --speed-factor 0.5   # slow motion (lockstep)
+    python benchmarks/px4_vs_stock.py --px4 <PX4 checkout> --instance 1   # PX4 instance 1 (UDP 14541): beside another SITL
     python benchmarks/px4_vs_stock.py --url udpin:127.0.0.1:14540               # a SITL already running
 """
 from __future__ import annotations
@@ -56,6 +56,7 @@ from metatune_torch.evaluation.grid import cell_tasks  # noqa: E402
 from metatune_torch.gains import DEFAULT_GAINS  # noqa: E402
 from metatune_torch.vehicles import SIH_QUADX  # noqa: E402
 from px4_bridge.backend import PX4Backend  # noqa: E402
+from px4_bridge.flightlog import save_flight  # noqa: E402
 from px4_bridge.link import DEFAULT_URL  # noqa: E402
 from px4_bridge.stock import StockPX4  # noqa: E402
 
@@ -178,23 +179,9 @@ def _bench(args, sitl) -> int:
 
 
 def _save_log(folder: str, n: int, method: str, rep: int, idx, cells, fl) -> None:
-    """One flight's per-tick log as ``<folder>/flight<n>_<method>.npz`` (t s; pos, pos_est,
-    pos_ref (B, N, 3) m world NED; gains (B, N, 18) where the loop records them; the companion's
-    u (B, N, 4) N, N·m, ESO state xh (B, N, 28), att_est (B, N, 9) and t_sample (B, N, 3): the
-    estimate's vehicle time, its arrival and the tick's start, s; cells as "kind speed"),
-    written to a temporary name and renamed so a killed run leaves no half file."""
-    os.makedirs(folder, exist_ok=True)
-    arrays = {"t": fl.t.numpy(), "pos": fl.pos.numpy(), "pos_ref": fl.pos_ref.numpy(),
-              "cells": [f"{cells[c][2]} {cells[c][0]:g}" for c in idx], "repeat": rep}
-    for name in ("pos_est", "gains"):
-        if getattr(fl, name) is not None:
-            arrays[name] = getattr(fl, name).numpy()
-    for name, a in ((fl.info or {}).get("trace") or {}).items():  # the companion's u, ESO state, attitude
-        arrays[name] = a
-    path = os.path.join(folder, f"flight{n}_{method}.npz")
-    tmp = path + ".part.npz"
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
+    """One flight's per-tick log as ``<folder>/flight<n>_<method>.npz`` (``px4_bridge.flightlog``)."""
+    save_flight(os.path.join(folder, f"flight{n}_{method}.npz"), fl, [f"{cells[c][2]} {cells[c][0]:g}" for c in idx],
+                repeat=rep)
 
 
 def _kv(text: str):

@@ -30,8 +30,12 @@ flights flown), leaving the file for ``python -m px4_bridge.restore <file>``. ``
 tries once more. A Ctrl-C still propagates (:class:`FlightInterrupted`, a
 ``KeyboardInterrupt`` carrying the partial ``FlightLog``) after the vehicle is safe.
 
-What PX4 cannot do, and so is not flown: the tasks' wind ``tasks.dist`` (SIH has no wind)
-and their sensor noise ``tasks.noise`` (PX4's EKF has its own); both are reported in ``info``.
+The tasks' wind ``tasks.dist`` is streamed to the vehicle each task tick where it can apply it
+(the package's patched SIH: ``wind.py``; ``info["wind_applied"]``), else flown in calm air.
+With ``state_source="mocap"`` EKF2 fuses SIH's truth plus mocap-like noise instead of GPS
+(``mocap.py``), so PX4's estimate stays within about a centimetre of the truth and an RMSE
+against the truth measures the control. Not flown: the tasks' sensor noise ``tasks.noise``
+(PX4's EKF has its own); reported in ``info``.
 """
 from __future__ import annotations
 
@@ -57,6 +61,7 @@ from .convert import yaw_from_R
 from .link import DEFAULT_URL, LinkError, MavLink
 from .offboard import (Interrupted, LeftOffboard, OffboardConfig, OffboardLoop, OffboardSession, ParamsRefused,
                        abort_for, flight_statuses, handover, make_abort, new_record)
+from . import environment
 from .params import OriginalsStore, ParamClient, ParamError
 
 log = logging.getLogger(__name__)
@@ -97,6 +102,7 @@ class PX4Backend:
         self.originals_file = originals_file
         self.originals: Optional[OriginalsStore] = None  # made at the first flight, shared by all of them
         self.link_lost: Optional[str] = None              # set once the vehicle stopped answering for good
+        self._flights = 0                                 # fly() calls so far (seeds the mocap noise)
 
     def set_run_dir(self, path: str):
         """Keep the parameters' originals in ``path/px4_params_original.json`` (unless
@@ -176,9 +182,6 @@ class PX4Backend:
                              f"({artefact.dt} s)")
         tasks = tasks.to(dtype=torch.float64, device="cpu")
         B, dt = tasks.batch, tasks.dt
-        wind = bool(tasks.dist.abs().max() > 0)
-        if wind:
-            log.warning("px4: the tasks' wind cannot be applied on PX4 (SIH has no wind); flown in calm air")
         link = self._connect()
         try:
             self._ready(link)
@@ -194,15 +197,18 @@ class PX4Backend:
         recs = [None] * B
         self._done = [False] * B
         aborted, reason, values, clamped, rates, truth = None, None, {}, [], {}, False
-        interrupted = False
+        interrupted, env = False, environment.FlightEnvironment(cfg.state_source)
         try:
             rates = loop.configure_telemetry()
             est = link.wait_estimate(2.0)
             truth = self._wait_truth(link, est) if "HIL_STATE_QUATERNION" in rates else False
+            env = environment.prepare(link, params, cfg, tasks, truth, seed=self._flights)
+            loop.wind = env.wind
             try:
-                values, clamped = loop.apply_gains(self._first_gains(aux, est, tasks))
+                values, clamped = loop.apply_gains(self._first_gains(aux, est, tasks), env.owned)
             except ParamError as e:
                 raise make_abort(ParamsRefused, f"PX4 did not take the gains: {e}") from None
+            est = environment.wait_ready(env, link)
             plan = self._plan(tasks, est)
             session.enter()
             loop.start_gain_streaming()
@@ -214,16 +220,19 @@ class PX4Backend:
                 if session.active:
                     session.leave(cfg.on_interrupt, f"{type(e).__name__}: {e}")
                 self.restore_params(wait=False)
+                env.stop()
                 raise
             interrupted = isinstance(e, KeyboardInterrupt)
         finally:
             loop.stop_gain_streaming()
+            self._flights += 1
         if aborted is not None:
             reason = str(aborted)
             log.error("px4: flight aborted (%s): %s", aborted.status, aborted)
         status = flight_statuses(self._done, aborted)
         halt = self._finish(session, aborted)
         self.restore_params(wait=halt is None)
+        env.stop()
         info = {"backend": self.name, "url": self.url, "mode": cfg.mode, "type_mask": loop.type_mask,
                 "setpoint_rate_hz": 1.0 / (loop.send_every * dt), "telemetry_requested": rates,
                 "truth_source": "hil_state_quaternion" if truth else "estimate",
@@ -233,7 +242,7 @@ class PX4Backend:
                 "tick_compute_ms": _stats(loop.compute_s), "tick_late_ms": _stats(loop.late_s),
                 "aborted": reason, "halt": halt, "params_left_changed": self._store().snapshot(),
                 "originals_file": self._store().path, "foreign_sources": {str(k): v for k, v in link.foreign.items()},
-                "wind_applied": False, "wind_requested": wind, "sensor_noise_applied": False,
+                **env.info(cfg), "sensor_noise_applied": False,
                 "config": asdict(cfg), "vehicle": airframe.to_dict()}
         out = self._log(tasks, recs, truth, info, status, halt)
         if interrupted:
@@ -298,7 +307,7 @@ class PX4Backend:
             else:
                 ctl = handover(OnlineController(art, 1, n_steps=tasks.n_steps), ctl)
                 recs[i] = new_record()
-                loop.run(ctl, chunk, recs[i])
+                loop.run(ctl, chunk, recs[i], wind=tasks.dist[i].numpy())
                 self._done[i] = True
 
     def _finish(self, session, aborted) -> Optional[str]:

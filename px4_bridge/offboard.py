@@ -52,6 +52,9 @@ _WHY = {"MC_YAW_TQ_CUTOFF": "PX4's 2 Hz low-pass of the yaw torque would lag the
         "MC_BAT_SCALE_EN": "battery scaling would rescale the torque and thrust the setpoint was computed for"}
 
 
+STATE_SOURCES = ("gps", "mocap")
+
+
 @dataclass
 class OffboardConfig:
     """Settings of the offboard loop (times in vehicle seconds, see ``clock.py``)."""
@@ -94,6 +97,13 @@ class OffboardConfig:
     land_timeout: float = 30.0        # s to wait for touchdown and disarm (while the link answers)
     link_wait_s: float = 10.0         # s to wait for a lost link to answer again (to restore the
                                       # parameters and land) before giving up on the vehicle
+    wind: bool = True                 # stream the tasks' wind where the vehicle applies it (the
+                                      # package's patched SIH, wind.py); false: calm air
+    state_source: str = "gps"         # what EKF2 fuses: "gps" (PX4's own set-up) or "mocap" (SIH's
+                                      # truth + mocap-like noise as external vision, GPS off; mocap.py)
+    mocap_noise_pos: float = 0.002    # m, per axis (1 sigma), state_source "mocap"
+    mocap_noise_att: float = 0.0035   # rad, per axis (1 sigma)
+    mocap_delay_ms: float = 6.0       # EKF2_EV_DELAY: the mocap sample's age on arrival at PX4
 
     def __post_init__(self):
         if self.mode not in setpoints.MODES:
@@ -102,6 +112,11 @@ class OffboardConfig:
             raise ValueError(f"offboard.setpoint_rate_hz must be >= 50 Hz, got {self.setpoint_rate_hz}")
         if self.pace not in PACES:
             raise ValueError(f"offboard.pace must be one of {PACES}, got {self.pace!r}")
+        if self.state_source not in STATE_SOURCES:
+            raise ValueError(f"offboard.state_source must be one of {STATE_SOURCES}, got {self.state_source!r}")
+        if self.state_source == "mocap" and not self.truth_rate_hz >= 30.0:
+            raise ValueError(f"offboard.state_source=mocap streams SIH's truth: truth_rate_hz must be >= 30 Hz, "
+                             f"got {self.truth_rate_hz}")
         if self.stream_gains not in ("auto", "on", "off"):
             raise ValueError(f"offboard.stream_gains must be auto, on or off, got {self.stream_gains!r}")
         for name in ("on_divergence", "on_telemetry_loss", "on_interrupt"):
@@ -306,6 +321,7 @@ class OffboardLoop:
         self.pacer = TickPacer(link, cfg, self.dt, cannot_keep_up(cfg, self.dt))
         self.compute_s = []   # per tick: controller time, s
         self._last_est_t = None
+        self.wind = None      # a wind.WindStream while the tasks' wind is applied
 
     # -- set-up ----------------------------------------------------------------------------------
     def configure_telemetry(self) -> dict:
@@ -327,11 +343,12 @@ class OffboardLoop:
                 log.info("GPS_GLOBAL_ORIGIN not available (%s); ground truth will be aligned to the estimate", e)
         return got
 
-    def apply_gains(self, gains: torch.Tensor) -> tuple:
+    def apply_gains(self, gains: torch.Tensor, owned: Optional[dict] = None) -> tuple:
         """Set PX4's MC_* from gains (18,) (k_R = [6:9], k_Ω = [9:12]) and the parameters the
         mode depends on (``params.mode_params``: in rates mode MC_YAW_TQ_CUTOFF = 0,
         MC_BAT_SCALE_EN = 0); all confirmed, their originals on disk first, restored at the
-        end. Returns (values set, MC_* values the gains asked for outside PX4's range)."""
+        end; ``owned`` more parameters set the same way (e.g. the mocap source's EKF2 ones).
+        Returns (values set, MC_* values the gains asked for outside PX4's range)."""
         g = gains.detach().cpu().double().reshape(-1).numpy()
         mode = self.cfg.mode
         _, _, notes = mc_gain_bounds(self.vehicle, mode).project(g[L.G_KR], g[L.G_KW])
@@ -347,6 +364,7 @@ class OffboardLoop:
         extra = mode_params(mode)
         for name, v in extra.items():
             log.info("px4: %s mode: %s = %g (%s)", mode, name, v, _WHY.get(name, "the setpoint form needs it"))
+        extra.update(owned or {})
         self.params.set_many({**values, **extra})
         self.rate_gain = torque_scale(self.vehicle) * np.array(
             [self.params.current[n] for n in ("MC_ROLLRATE_P", "MC_PITCHRATE_P", "MC_YAWRATE_P")])
@@ -364,13 +382,20 @@ class OffboardLoop:
             self.streamer = None
 
     # -- the loop ---------------------------------------------------------------------------------
-    def run(self, ctl: OnlineController, chunk: Chunk, record: Optional[dict] = None):
-        """Fly ``chunk`` (ticks k = 0..n−1); ``record`` (dict of lists) collects per-tick logs."""
+    def run(self, ctl: OnlineController, chunk: Chunk, record: Optional[dict] = None, wind=None):
+        """Fly ``chunk`` (ticks k = 0..n−1); ``record`` (dict of lists) collects per-tick logs;
+        ``wind`` (n, 6) the task's wrench ``[d_f N world NED, d_τ N·m body FRD]``, sent to the
+        vehicle each tick while :attr:`wind` streams (the controller never reads it)."""
         clock = self.link.clock
+        stream = self.wind if wind is not None else None
         for k in range(chunk.n):
             tick = self.pacer.wait()
+            if stream is not None:
+                stream.send(wind[k])
             self._tick(ctl, chunk, k, tick.now, tick.t_tick, record)
             self.compute_s.append(clock.wall(clock.now() - tick.now))
+        if stream is not None:
+            stream.calm()
 
     @property
     def overruns(self) -> int:

@@ -104,4 +104,15 @@ PARAMS = {
     "COM_OBL_RC_ACT": ParamSpec(0, 0, 7, is_int=True),  # offboard loss action (0 position -> hold without RC)
     "COM_DISARM_LAND": ParamSpec(2.0, -1.0, 20.0), "COM_DISARM_PRFLT": ParamSpec(10.0, -1.0, 20.0),
     "MAV_SYS_ID": ParamSpec(1, 1, 250, is_int=True),
+    # EKF2 aiding sources (params_external_vision/gnss/barometer/magnetometer.yaml, v1.16.0):
+    # what mocap.ekf2_params sets to fuse a motion-capture stream instead of GPS
+    "EKF2_EV_CTRL": ParamSpec(0, 0, 15, is_int=True), "EKF2_GPS_CTRL": ParamSpec(7, 0, 15, is_int=True),
+    "EKF2_BARO_CTRL": ParamSpec(1, 0, 1, is_int=True), "EKF2_HGT_REF": ParamSpec(1, 0, 3, is_int=True),
+    "EKF2_MAG_TYPE": ParamSpec(0, 0, 6, is_int=True), "EKF2_EV_NOISE_MD": ParamSpec(0, 0, 1, is_int=True),
+    "EKF2_EVP_NOISE": ParamSpec(0.1, 0.01, None), "EKF2_EVA_NOISE": ParamSpec(0.1, 0.05, None),
+    "EKF2_EV_DELAY": ParamSpec(0.0, 0.0, 300.0),  # ms
+    "EKF2_RNG_CTRL": ParamSpec(1, 0, 2, is_int=True),  # range-finder height (SIH simulates one)
 }
+# the EKF2 parameters the mocap state source owns (set, originals kept, restored like the gains)
+MOCAP_PARAMS = ("EKF2_EV_CTRL", "EKF2_GPS_CTRL", "EKF2_BARO_CTRL", "EKF2_HGT_REF", "EKF2_MAG_TYPE",
+                "EKF2_EV_NOISE_MD", "EKF2_EVP_NOISE", "EKF2_EVA_NOISE", "EKF2_EV_DELAY", "EKF2_RNG_CTRL")

@@ -9,10 +9,15 @@
 
       git clone --recursive -b v1.16.0 https://github.com/PX4/PX4-Autopilot <dir>
 
-* ``build``: applies ``sitl_patches/px4-v1.16.0-sih-loopback.patch`` (idempotent: a patch
-  already applied is detected with ``git apply --reverse --check``): a ``sih.px4board``
-  overlay that turns off what SIH does not need (DDS, Gazebo, rovers, UUVs, examples...), and
-  ``Mavlink::init_udp()`` binding 127.0.0.1 instead of every interface. Then it makes (or
+* ``build``: applies the patches in ``sitl_patches/`` in name order (idempotent: a patch
+  already applied is detected with ``git apply --reverse --check``):
+  ``px4-v1.16.0-sih-loopback.patch``, a ``sih.px4board`` overlay that turns off what SIH does
+  not need (DDS, Gazebo, rovers, UUVs, examples...), and ``Mavlink::init_udp()`` binding
+  127.0.0.1 instead of every interface; ``px4-v1.16.0-sih-wind.patch``, wind for SIH's
+  multicopter (v1.16 has none): ``SIH_WIND_N``/``SIH_WIND_E`` (m/s, drag on the air-relative
+  velocity, as later PX4 releases have them) and a streamed wrench, a ``DEBUG_FLOAT_ARRAY``
+  named ``MT_WIND`` (force NED N, torque body FRD N·m, hold s) that the bridge sends with
+  the task's wind (``px4_bridge/wind.py``). Then it makes (or
   reuses) a venv with PX4's Python build dependencies (:data:`BUILD_DEPS`, from PyPI) and runs
   ``GIT_SUBMODULES_ARE_EVIL=1 make px4_sitl_sih -jN`` (``nice``), with a timeout.
 * ``start``: a fresh vehicle (``parameters.bson``, ``parameters_backup.bson`` and ``dataman``
@@ -49,16 +54,23 @@ log = logging.getLogger("px4_bridge.sitl")
 
 TAG = "v1.16.0"
 TAG_COMMIT = "6ea3539157ca358c70a515878b77077af7d4611d"
-DEFAULT_MIRRORS = "/work/.mirror"
-# repository -> mirror folder name under --mirrors (``<owner>+<name>/repo``)
+MIRRORS_ENV = "PX4_MIRRORS"   # where --mirrors is read from when not given
+# repository -> mirror folder name under --mirrors (``<owner>+<name>/repo`` or ``<owner>+<name>``)
 MIRRORS = {
-    "px4": "bhanuprakashjh+PX4-Autopilot-Private",  # a public fork carrying tag v1.16.0
+    "px4": "PX4+PX4-Autopilot",
     "mavlink": "mavlink+mavlink",
     "pymavlink": "ArduPilot+pymavlink",
     "libevents": "mavlink+libevents",
     "gpsdrivers": "PX4+PX4-GPSDrivers",
     "heatshrink": "PX4+heatshrink",
 }
+# other names a mirror of the same history may have (a public fork that carries tag v1.16.0)
+MIRROR_ALTERNATIVES = {"px4": ("bhanuprakashjh+PX4-Autopilot-Private",)}
+# what ``make px4_sitl_sih`` needs on the machine (Debian: apt-get install gcc g++ cmake ninja-build make git)
+BUILD_TOOLS = ("gcc", "g++", "cmake", "ninja", "make", "git")
+MIRROR_RECIPE = (
+    "for r in PX4/PX4-Autopilot mavlink/mavlink ArduPilot/pymavlink mavlink/libevents PX4/PX4-GPSDrivers "
+    "PX4/heatshrink; do git clone --mirror https://github.com/$r <mirrors>/${r/\\//+}/repo; done")
 # submodule path -> mirror key (commits: whatever the checked-out superproject records)
 SUBMODULES = [
     ("src/modules/mavlink/mavlink", "mavlink"),
@@ -69,7 +81,8 @@ SUBMODULES = [
 SPARSE = "/*\n!/docs/\n!/src/modules/gyro_fft/CMSIS_5/\n"
 BUILD_DEPS = ["empy==3.3.4", "kconfiglib", "jinja2", "pyros-genmsg", "jsonschema", "future", "pyyaml", "numpy",
               "packaging", "lxml"]
-PATCH = Path(__file__).with_name("sitl_patches") / "px4-v1.16.0-sih-loopback.patch"
+PATCH_DIR = Path(__file__).with_name("sitl_patches")
+PATCHES = tuple(sorted(PATCH_DIR.glob("px4-v1.16.0-*.patch")))
 TARGET = "px4_sitl_sih"
 ENV = {"PX4_SYS_AUTOSTART": "10040", "PX4_SIM_MODEL": "sihsim_quadx", "PX4_SIMULATOR": "sihsim"}
 FRESH = ("parameters.bson", "parameters_backup.bson", "dataman")
@@ -98,15 +111,32 @@ def _git(*args, cwd=None, timeout: float = 600.0) -> str:
 
 # -- checkout -------------------------------------------------------------------------------------
 def mirror_paths(mirrors: Optional[str] = None) -> dict:
-    """key -> bare git dir, for a ``--mirrors`` folder (default ``/work/.mirror``)."""
-    root = Path(mirrors or DEFAULT_MIRRORS)
+    """key -> bare git dir, for a ``--mirrors`` folder (default ``$PX4_MIRRORS``) that holds
+    ``<owner>+<name>/repo`` (or ``<owner>+<name>``) for each repository of :data:`MIRRORS`
+    (PX4-Autopilot itself, or a fork of it that carries tag v1.16.0: :data:`MIRROR_ALTERNATIVES`).
+    Made with ``git clone --mirror`` (:data:`MIRROR_RECIPE`)."""
+    mirrors = mirrors or os.environ.get(MIRRORS_ENV)
+    if not mirrors:
+        raise SitlError(f"--mirrors (or ${MIRRORS_ENV}) must name the folder of bare mirrors; make one with: "
+                        f"{MIRROR_RECIPE}")
+    root = Path(mirrors)
     out = {}
     for key, name in MIRRORS.items():
-        p = root / name / "repo"
-        if not p.is_dir():
-            p = root / name
+        for cand in (name, *MIRROR_ALTERNATIVES.get(key, ())):
+            p = root / cand / "repo"
+            if not p.is_dir():
+                p = root / cand
+            if p.is_dir():
+                break
+        else:
+            p = root / name / "repo"
         out[key] = p
     return out
+
+
+def missing_build_tools() -> list:
+    """The programs of :data:`BUILD_TOOLS` not on PATH."""
+    return [t for t in BUILD_TOOLS if shutil.which(t) is None]
 
 
 def checkout(px4_dir, mirrors: Optional[str] = None, timeout: float = 1800.0) -> Path:
@@ -123,6 +153,9 @@ def checkout(px4_dir, mirrors: Optional[str] = None, timeout: float = 1800.0) ->
     px4.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     log.info("cloning %s (shared) into %s", m["px4"], px4)
+    log.warning("the checkout borrows the mirrors' objects (git clone --shared): moving or deleting %s breaks it "
+                "(git repack -a -d in each repository, then removing .git/objects/info/alternates, detaches it)",
+                Path(m["px4"]).parent.parent if m["px4"].name == "repo" else Path(m["px4"]).parent)
     _git("clone", "-q", "--no-checkout", "--shared", m["px4"], px4, timeout=timeout)
     _git("sparse-checkout", "init", "--no-cone", cwd=px4)
     (px4 / ".git" / "info" / "sparse-checkout").write_text(SPARSE)
@@ -155,7 +188,7 @@ def _recorded(repo: Path, path: str) -> str:
 
 
 # -- build ----------------------------------------------------------------------------------------
-def patch_state(px4_dir, patch: Path = PATCH) -> str:
+def patch_state(px4_dir, patch: Path) -> str:
     """``"applied"``, ``"clean"`` (applies) or ``"conflict"`` (neither way applies)."""
     px4 = Path(px4_dir)
     ok = lambda *a: subprocess.run(["git", "apply", *a, str(patch)], cwd=px4, capture_output=True,  # noqa: E731
@@ -167,8 +200,8 @@ def patch_state(px4_dir, patch: Path = PATCH) -> str:
     return "conflict"
 
 
-def apply_patch(px4_dir, patch: Path = PATCH) -> bool:
-    """Apply the shipped SITL patch unless it is already applied; returns whether it applied it."""
+def apply_patch(px4_dir, patch: Path) -> bool:
+    """Apply one shipped SITL patch unless it is already applied; returns whether it applied it."""
     state = patch_state(px4_dir, patch)
     if state == "applied":
         log.info("patch %s already applied", patch.name)
@@ -176,8 +209,13 @@ def apply_patch(px4_dir, patch: Path = PATCH) -> bool:
     if state == "conflict":
         raise SitlError(f"{patch} neither applies nor is applied in {px4_dir} (local changes? another PX4 version?)")
     _git("apply", patch, cwd=px4_dir)
-    log.info("applied %s (sih.px4board overlay; MAVLink UDP bound to 127.0.0.1)", patch.name)
+    log.info("applied %s", patch.name)
     return True
+
+
+def apply_patches(px4_dir) -> int:
+    """Every patch of :data:`PATCHES`, in order; returns how many it applied now."""
+    return sum(apply_patch(px4_dir, p) for p in PATCHES)
 
 
 def build_venv(venv, timeout: float = 900.0) -> Path:
@@ -202,7 +240,11 @@ def build(px4_dir, venv=None, jobs: int = 2, timeout: float = 3600.0, nice: int 
     px4 = Path(px4_dir).resolve()
     if not (px4 / "Makefile").exists():
         raise SitlError(f"{px4} is not a PX4-Autopilot checkout (no Makefile): run checkout first")
-    apply_patch(px4)
+    missing = missing_build_tools()
+    if missing:
+        raise SitlError(f"the PX4 build needs {', '.join(BUILD_TOOLS)} on PATH; missing: {', '.join(missing)} "
+                        f"(Debian/Ubuntu: apt-get install gcc g++ cmake ninja-build make git)")
+    apply_patches(px4)
     py = build_venv(venv or px4.parent / "px4-build-venv")
     env = dict(os.environ, GIT_SUBMODULES_ARE_EVIL="1", PATH=f"{py.parent}{os.pathsep}{os.environ.get('PATH', '')}")
     env.pop("PYTHONPATH", None)
@@ -497,7 +539,10 @@ def main(argv=None) -> int:
         description="Check out, build, start and stop a real PX4 v1.16.0 SITL (SIH quad-X, no external "
                     "simulator) on 127.0.0.1.",
         epilog="examples:\n"
-               "  python -m px4_bridge.sitl checkout --px4 ~/px4/PX4 --mirrors /work/.mirror\n"
+               "  python -m px4_bridge.sitl checkout --px4 ~/px4/PX4 --mirrors <mirrors>\n"
+               "      (<mirrors>: bare mirrors, made once with\n"
+               f"       {MIRROR_RECIPE};\n"
+               "       the checkout shares their objects (git clone --shared): keep the mirrors where they are)\n"
                "      (with internet: git clone --recursive -b v1.16.0 https://github.com/PX4/PX4-Autopilot ~/px4/PX4)\n"
                "  python -m px4_bridge.sitl build --px4 ~/px4/PX4 -j2\n"
                "  python -m px4_bridge.sitl start --px4 ~/px4/PX4 [--speed-factor 0.5]\n"
@@ -508,7 +553,7 @@ def main(argv=None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     def common(p, instance=False):
-        p.add_argument("--px4", required=True, help="the PX4-Autopilot checkout (e.g. /work/px4/PX4)")
+        p.add_argument("--px4", required=True, help="the PX4-Autopilot checkout (e.g. ~/px4/PX4)")
         if instance:
             p.add_argument("-i", "--instance", type=int, default=0,
                            help="PX4 instance 0..9 (default 0): its offboard link sends to UDP 14540 + i, it runs in "
@@ -516,9 +561,10 @@ def main(argv=None) -> int:
         return p
 
     p = common(sub.add_parser("checkout", help="PX4 v1.16.0 + the submodules SITL needs, from local mirrors"))
-    p.add_argument("--mirrors", default=DEFAULT_MIRRORS,
-                   help=f"folder with <owner>+<name>/repo bare mirrors of {', '.join(MIRRORS.values())} "
-                        f"(default {DEFAULT_MIRRORS})")
+    p.add_argument("--mirrors", default=None,
+                   help=f"folder with <owner>+<name>/repo bare mirrors (git clone --mirror) of "
+                        f"{', '.join(MIRRORS.values())} (default ${MIRRORS_ENV}); the checkout shares their objects "
+                        f"(git clone --shared), so it breaks if the mirrors move or are deleted")
     p.add_argument("--timeout", type=float, default=1800.0, help="s per git step (default 1800)")
     p = common(sub.add_parser("build", help="apply the SITL patch, make px4_sitl_sih"))
     p.add_argument("-j", "--jobs", type=int, default=2, help="make -j (default 2)")

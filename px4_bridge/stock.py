@@ -36,11 +36,13 @@ from metatune_torch import layout as L
 from metatune_torch.evaluation.backend import BackendError, FlightLog
 from metatune_torch.tasks import TaskBatch
 
+from . import environment
 from .backend import PX4Backend
 from .link import LinkError
-from .offboard import (Diverged, Interrupted, OffboardSession, abort_for, cannot_keep_up, check_link,
+from .offboard import (Diverged, Interrupted, OffboardSession, ParamsRefused, abort_for, cannot_keep_up, check_link,
                        flight_statuses, make_abort, new_record, send_every, truth_at)
 from .pacing import TickPacer
+from .params import ParamError
 
 log = logging.getLogger(__name__)
 
@@ -121,30 +123,46 @@ class StockPX4:
         self.ticks = self.stale = 0
         self.pacer = None
         aborted, rates, truth = None, {}, False
+        env = environment.FlightEnvironment(cfg.state_source)
         try:
             rates = self._configure_telemetry(link)
             est = link.wait_estimate(2.0)
             truth = be._wait_truth(link, est) if "HIL_STATE_QUATERNION" in rates else False
+            params = be._client(link)
+            env = environment.prepare(link, params, cfg, tasks, truth, seed=be._flights)
+            if env.owned:   # PX4's own controller flies with its stock gains; only the state source changes
+                try:
+                    params.set_many(env.owned)
+                except ParamError as e:
+                    raise make_abort(ParamsRefused, f"PX4 did not take the mocap source's parameters: {e}") from None
+            est = environment.wait_ready(env, link)
             plan = be._plan(tasks, est)
             session.enter()
-            self._fly_plan(link, plan, recs, done, dt, every)
+            self._fly_plan(link, plan, recs, done, dt, every, tasks.dist.numpy(), env.wind)
         except BaseException as e:
             aborted = abort_for(e, cfg, session.active)
             if aborted is None:  # a bug: never leave the vehicle in OFFBOARD
                 if session.active:
                     session.leave(cfg.on_interrupt, f"{type(e).__name__}: {e}")
+                be.restore_params(wait=False)
+                env.stop()
                 raise
+        finally:
+            be._flights += 1
         if aborted is not None:
             log.error("px4-stock: flight aborted (%s): %s", aborted.status, aborted)
         status = flight_statuses(done, aborted)
         halt = be._finish(session, aborted)
+        be.restore_params(wait=halt is None)
+        env.stop()
         info = {"backend": self.name, "url": be.url, "controller": "PX4 mc_pos_control (stock parameters)",
                 "setpoint": "SET_POSITION_TARGET_LOCAL_NED p+v+a+yaw", "type_mask": TYPE_MASK_PVA_YAW,
                 "setpoint_rate_hz": 1.0 / (every * dt), "telemetry_requested": rates,
                 "truth_source": "hil_state_quaternion" if truth else "estimate", "truth_frame": link.truth_frame.how,
                 "ticks": self.ticks, "overruns": self.overruns, "stale_estimates": self.stale, "coasted_ticks": 0,
                 "tick_late_ms": _stats(self.late_s), "aborted": None if aborted is None else str(aborted),
-                "halt": halt, "wind_applied": False, "sensor_noise_applied": False}
+                "halt": halt, **env.info(cfg), "sensor_noise_applied": False,
+                "params_left_changed": be._store().snapshot() if be.originals is not None else {}}
         out = be._log(tasks, recs, truth, info, status, halt)
         if isinstance(aborted, Interrupted):
             from .backend import FlightInterrupted
@@ -170,7 +188,7 @@ class StockPX4:
                 log.info("GPS_GLOBAL_ORIGIN not available (%s); ground truth will be aligned to the estimate", e)
         return got
 
-    def _fly_plan(self, link, plan, recs, done, dt: float, every: int):
+    def _fly_plan(self, link, plan, recs, done, dt: float, every: int, dist=None, wind=None):
         cfg = self.backend.cfg
         cos_tilt = math.cos(math.radians(cfg.max_tilt_deg))
         # the companion's pacing (bridge or vehicle clock) and late-tick rules, so both fly the
@@ -181,8 +199,11 @@ class StockPX4:
             rec = None
             if i is not None:
                 rec = recs[i] = new_record()
+            stream = wind if i is not None else None
             for k in range(chunk.n):
                 tick = pacer.wait()
+                if stream is not None:
+                    stream.send(dist[i, k])
                 now, t_tick = tick.now, tick.t_tick
                 est = check_link(link, cfg, now)
                 r = chunk.ref[k].numpy()
@@ -206,6 +227,8 @@ class StockPX4:
                     rec["att_est"].append(s.R.reshape(9))
                     rec["gains"].append(np.full(18, np.nan))
                     rec["u"].append(np.full(4, np.nan))
+            if stream is not None:
+                stream.calm()
             if i is not None:
                 done[i] = True
 

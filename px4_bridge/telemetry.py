@@ -54,7 +54,7 @@ class StateSample:
         age = min(max(t_now - self.t_rx if age is None else age, 0.0), max_age)
         if age == 0.0:
             return self
-        return replace(self, p=self.p + self.v * age, R=self.R @ _exp_so3(self.W * age),
+        return replace(self, p=self.p + self.v * age, R=self.R @ exp_so3(self.W * age),
                        t_vehicle=self.t_vehicle + age, t_rx=self.t_rx + age)
 
 
@@ -108,7 +108,8 @@ class SampleAge:
         return t_now - (sample.t_vehicle + self._q[0][1])
 
 
-def _exp_so3(phi: np.ndarray) -> np.ndarray:
+def exp_so3(phi: np.ndarray) -> np.ndarray:
+    """exp(φ^) for a rotation vector φ (rad), exact (Rodrigues; second order near 0)."""
     th = float(np.linalg.norm(phi))
     K = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
     if th < 1e-8:

@@ -4,14 +4,15 @@ parameters back.
 Skipped unless ``PX4_SITL_DIR`` points at a built PX4 checkout (``python -m px4_bridge.sitl
 checkout`` / ``build``, see ``px4_bridge/README.md`` "Real PX4 SITL"), and always in CI::
 
-    PX4_SITL_DIR=/work/px4/PX4 python -m pytest -m px4_sitl -q tests/test_px4_sitl.py
+    PX4_SITL_DIR=<PX4 checkout> python -m pytest -m px4_sitl -q tests/test_px4_sitl.py
 
 A fresh SITL is started (``sitl.SitlProcess``), the default gains fly one 2D circle
 (2 m/s, 5 s: arm, OFFBOARD, take-off, lead-in, circle, brake, land), and the test checks the
 status, the tracking, that the originals file is gone and that every MC_* parameter the
 flight changed reads back as it read before. ``PX4_SITL_SPEED_FACTOR`` (default 1) runs SIH
 in lockstep slow motion with the bridge's ``time_scale`` matched; a flight the bridge reports
-as not kept up (``aborted:late_ticks``) is flown once more on a fresh SITL at half that speed.
+as not kept up (``aborted:late_ticks``) is flown once more on a fresh SITL at half that speed,
+and that retry is reported: a ``SlowerRetry`` warning in pytest's summary ("1 passed, 1 warning").
 ``PX4_SITL_INSTANCE`` (default 0) runs PX4 instance i (``px4 -i i``, offboard link on UDP
 14540 + i), so the test does not share a port with another SITL or bridge on the machine.
 """
@@ -20,6 +21,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import warnings
 
 import pytest
 import torch
@@ -41,6 +43,10 @@ pytestmark = [
                        reason="opt-in: set PX4_SITL_DIR to a built PX4 v1.16 checkout (python -m px4_bridge.sitl "
                               "checkout/build --px4 <dir>) and run with -m px4_sitl"),
 ]
+
+class SlowerRetry(UserWarning):
+    """The 1x flight did not keep up; the test passed on its slower retry."""
+
 
 MC = P.ATT_P + P.RATE_P + P.RATE_I + P.RATE_D + P.RATE_FF + P.RATE_K
 DT = 0.005
@@ -74,8 +80,9 @@ def test_default_gains_fly_a_circle_on_px4_sitl(tmp_path, caplog):
     sf = float(os.environ.get("PX4_SITL_SPEED_FACTOR", "1"))
     fl, before, after, originals, px4_log = _fly(sf, tmp_path)
     if fl.statuses()[0] == "aborted:late_ticks":
-        logging.getLogger(__name__).warning("companion could not keep up at speed factor %g: flying again at %g",
-                                            sf, sf / 2)
+        warnings.warn(SlowerRetry(f"the companion loop could not keep up with PX4 SITL at speed factor {sf:g} "
+                                  f"({fl.info.get('overruns')} of {fl.info.get('ticks')} ticks late): passed only "
+                                  f"when flown again at {sf / 2:g}"))
         fl, before, after, originals, px4_log = _fly(sf / 2, tmp_path)
     info = fl.info
     assert fl.statuses() == ["ok"], (fl.statuses(), info.get("aborted"))

@@ -44,6 +44,13 @@ backend:
   land_timeout: 30.0              # s to wait for touchdown and disarm (only while the link answers)
   link_wait_s: 10.0               # s to wait for a lost link to answer again (to restore the parameters
                                   # and land); then the grid stops and writes the report of the flights flown
+  wind: true                      # stream the tasks' wind to a vehicle that applies it (the package's
+                                  # patched SIH, px4_bridge/wind.py); flights.csv: wind_applied
+  state_source: gps               # what EKF2 fuses: gps (PX4's set-up) | mocap (SIH truth + mocap-like
+                                  # noise as external vision, GPS off: px4_bridge/mocap.py)
+  mocap_noise_pos: 0.002          # m per axis (1 sigma), state_source=mocap
+  mocap_noise_att: 0.0035         # rad per axis (1 sigma)
+  mocap_delay_ms: 6.0             # EKF2_EV_DELAY: the mocap sample's age on arrival at PX4
   originals_file: null            # where the MC_* originals are kept (null: <run dir>/px4_params_original.json);
                                   # after a kill -9: python -m px4_bridge.restore <that file>
   crash:

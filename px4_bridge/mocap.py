@@ -1,0 +1,126 @@
+"""A motion-capture state source for PX4 SITL: SIH's truth, with mocap-like noise, fed to EKF2.
+
+On SIH with its simulated GPS, PX4's estimate sits 0.15–0.9 m from the truth in 2–4 m/s
+manoeuvres (DESIGN §8), so an RMSE against the truth measures PX4's EKF, not the controller.
+A lab flies such tracks with motion capture fused by EKF2 as external vision. This module
+does the same over MAVLink, the path a lab's mocap takes (mocap → companion → ``ODOMETRY``):
+
+* each ground-truth sample SIH sends (``HIL_STATE_QUATERNION``, projected onto the
+  estimator's origin by ``telemetry.TruthFrame``) is sent straight back as ``ODOMETRY``
+  (``MAV_FRAME_LOCAL_NED``, ``MAV_ESTIMATOR_TYPE_VISION``: PX4 v1.16 publishes that as
+  ``vehicle_visual_odometry``, which EKF2 fuses; ``MAV_ESTIMATOR_TYPE_MOCAP`` goes to a topic
+  EKF2 does not read), position and attitude only, each with its own Gaussian noise
+  (``noise_pos`` m, ``noise_att`` rad, per axis, seeded), from the receive thread so the
+  sample is not held for a control tick;
+* the EKF2 parameters of :func:`ekf2_params` make it the only position and yaw source:
+  vision position and yaw fused (``EKF2_EV_CTRL`` = 11), GPS, barometer and range finder off,
+  vision height, no magnetometer, the vision noise from the parameters, and ``EKF2_EV_DELAY`` the sample's
+  age on arrival (the bridge answers no TIMESYNC, so PX4 stamps the sample on receipt: the
+  delay places it back where it was taken; EKF2 reads this delay per sample, its buffer is
+  sized by ``EKF2_DELAY_MAX``). They are owned like every parameter the bridge sets:
+  originals on disk first, restored at the end.
+
+What reaches the bridge is quantised: ``HIL_STATE_QUATERNION`` carries latitude/longitude in
+1e-7 deg (about 1.1 cm north, 0.8 cm east at SIH's 47° N) and altitude in mm, so the truth
+itself is uniform within ±0.55 cm (0.3 cm RMS) per horizontal axis; the noise comes on top.
+The truth's age is known where PX4 stamps it (the package's ``px4-v1.16.0-truth-time.patch``:
+``time_usec`` = the sample's own time); :attr:`MocapSource.ages` records ``vehicle now −
+sample time`` at each send, which is what ``EKF2_EV_DELAY`` should be.
+"""
+from __future__ import annotations
+
+import logging
+from typing import Dict, Optional
+
+import numpy as np
+
+from . import px4
+from .convert import R_to_quat
+from .link import MavLink, M
+from .telemetry import SampleAge, exp_so3
+
+log = logging.getLogger(__name__)
+
+EV_CTRL_POS_YAW = 1 | 2 | 8   # EKF2_EV_CTRL bits: horizontal position, vertical position, yaw
+HGT_REF_VISION = 3            # EKF2_HGT_REF
+MAG_TYPE_NONE = 5             # EKF2_MAG_TYPE
+
+
+def ekf2_params(delay_ms: float, noise_pos: float, noise_att: float) -> Dict[str, float]:
+    """The EKF2 parameters that make the mocap stream its only position and yaw source."""
+    if not 0.0 <= delay_ms <= 300.0:
+        raise ValueError(f"backend.mocap_delay_ms must lie in [0, 300] ms (EKF2_EV_DELAY), got {delay_ms}")
+    out = {"EKF2_EV_CTRL": EV_CTRL_POS_YAW, "EKF2_GPS_CTRL": 0, "EKF2_BARO_CTRL": 0,
+            "EKF2_HGT_REF": HGT_REF_VISION, "EKF2_MAG_TYPE": MAG_TYPE_NONE, "EKF2_EV_NOISE_MD": 1,
+            # PX4's lower bounds: 0.01 m, 0.05 rad; a mocap's own noise is below them
+            "EKF2_EVP_NOISE": max(0.01, 3.0 * noise_pos), "EKF2_EVA_NOISE": max(0.05, 3.0 * noise_att),
+            "EKF2_EV_DELAY": float(delay_ms),
+            # SIH's simulated range finder would otherwise be fused for height near the ground
+            # (EKF2_RNG_CTRL 1, "conditional"): 3–7 cm from the mocap's height, measured on SIH
+            "EKF2_RNG_CTRL": 0}
+    assert tuple(out) == px4.MOCAP_PARAMS
+    return out
+
+
+class MocapSource:
+    """Feeds every ground-truth sample back to PX4 as vision ``ODOMETRY``; a link listener.
+
+    ``seed`` for the noise. The ages it records read the vehicle clock as the bridge clock
+    minus the fastest recent delivery of PX4's own estimate (``telemetry.SampleAge``), so an
+    age is the truth's delivery delay beyond the estimate's fastest (a lower bound of 1–2 ms)."""
+
+    def __init__(self, link: MavLink, noise_pos: float = 0.002, noise_att: float = 0.0035, seed: int = 0):
+        for name, v, hi in (("noise_pos", noise_pos, 0.1), ("noise_att", noise_att, 0.1)):
+            if not 0.0 <= v <= hi:
+                raise ValueError(f"backend.mocap_{name} must lie in [0, {hi}], got {v}")
+        self.link, self.noise_pos, self.noise_att = link, float(noise_pos), float(noise_att)
+        self.rng = np.random.default_rng(seed)
+        self._clock_offset = SampleAge()
+        self.sent = 0
+        self.ages = []            # s, vehicle now − truth sample time, at each send (where known)
+        self._last_t = None
+        self._on = False
+
+    def start(self) -> "MocapSource":
+        if not self._on:
+            self.link.add_listener(self._on_message)
+            self._on = True
+        return self
+
+    def stop(self):
+        if self._on:
+            self.link.remove_listener(self._on_message)
+            self._on = False
+
+    def _on_message(self, msg):
+        if msg.get_type() != "HIL_STATE_QUATERNION":
+            return
+        tr = self.link.truth
+        if tr is None or tr.t_rx == self._last_t:
+            return
+        self._last_t = tr.t_rx
+        p = tr.p + self.rng.normal(0.0, self.noise_pos, 3)
+        phi = self.rng.normal(0.0, self.noise_att, 3)
+        R = tr.R @ exp_so3(phi)
+        cov = [float("nan")] + [0.0] * 20   # NaN first: "unknown", EKF2 takes the parameters
+        nan = float("nan")
+        try:
+            self.link.send("odometry", 0, M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, *map(float, p),
+                           [float(x) for x in R_to_quat(R)], nan, nan, nan, nan, nan, nan, cov, cov, 0,
+                           M.MAV_ESTIMATOR_TYPE_VISION, 100)
+        except Exception as e:  # the link closing under the listener; the EKF then times the source out
+            log.debug("mocap send failed: %s", e)
+            return
+        self.sent += 1
+        est = self.link.estimate
+        if est is not None and tr.t_vehicle > 0:
+            self._clock_offset.update(est)
+            self.ages.append(self.link.clock.now() - self._clock_offset.offset - tr.t_vehicle)
+
+    def age_stats(self) -> Optional[dict]:
+        """Percentiles (ms) of the recorded ages: what ``EKF2_EV_DELAY`` should be."""
+        if not self.ages:
+            return None
+        a = np.asarray(self.ages) * 1e3
+        return {"p5": float(np.percentile(a, 5)), "p50": float(np.percentile(a, 50)),
+                "p95": float(np.percentile(a, 95)), "n": int(a.size)}
