@@ -58,6 +58,7 @@ from metatune_torch.vehicles import SIH_QUADX  # noqa: E402
 from px4_bridge.backend import PX4Backend  # noqa: E402
 from px4_bridge.flightlog import save_flight  # noqa: E402
 from px4_bridge.link import DEFAULT_URL  # noqa: E402
+from px4_bridge.offboard import parse_setting  # noqa: E402
 from px4_bridge.stock import StockPX4  # noqa: E402
 
 log = logging.getLogger("px4_vs_stock")
@@ -107,7 +108,10 @@ def _bench(args, sitl) -> int:
     # every control tick (OffboardConfig's default, 200 Hz, capped at 1/dt by the loop): a 10 ms
     # hold of a 5 ms controller's command cost the tuned policy half its margin on the peer
     rate = args.rate if args.rate else 1.0 / art.dt
-    overrides = dict(_kv(x) for x in args.offboard)
+    try:
+        overrides = dict(parse_setting(x) for x in args.offboard)
+    except ValueError as e:
+        raise SystemExit(f"--offboard: {e}") from None
 
     def backends():
         be = PX4Backend(args.url, connect_timeout=args.connect_timeout, time_scale=time_scale, vehicle=SIH_QUADX,
@@ -182,19 +186,6 @@ def _save_log(folder: str, n: int, method: str, rep: int, idx, cells, fl) -> Non
     """One flight's per-tick log as ``<folder>/flight<n>_<method>.npz`` (``px4_bridge.flightlog``)."""
     save_flight(os.path.join(folder, f"flight{n}_{method}.npz"), fl, [f"{cells[c][2]} {cells[c][0]:g}" for c in idx],
                 repeat=rep)
-
-
-def _kv(text: str):
-    """``KEY=VALUE`` -> (key, number or string)."""
-    k, sep, v = text.partition("=")
-    if not sep:
-        raise SystemExit(f"--offboard wants KEY=VALUE, got {text!r}")
-    for cast in (int, float):
-        try:
-            return k, cast(v)
-        except ValueError:
-            pass
-    return k, v
 
 
 def _reach(tasks, vehicle) -> list:

@@ -463,6 +463,20 @@ class OffboardLoop:
             record["t_sample"].append(np.array([est.t_vehicle, est.t_rx, now]))
 
 
+def parse_setting(text: str) -> tuple:
+    """``KEY=VALUE`` from a command line -> ``(key, value)``, VALUE an int, a float, a bool
+    (true/false) or else the string; raises ValueError (for an :class:`OffboardConfig` field)."""
+    k, sep, v = text.partition("=")
+    if not sep or not k:
+        raise ValueError(f"expected KEY=VALUE, got {text!r}")
+    for cast in (int, float):
+        try:
+            return k, cast(v)
+        except ValueError:
+            pass
+    return k, {"true": True, "false": False}.get(v.lower(), v)
+
+
 def send_every(setpoint_rate_hz: float, dt: float) -> int:
     """Ticks of ``dt`` s between two setpoints sent at ``setpoint_rate_hz`` (every tick when
     the rate is at or above the control rate ``1/dt``)."""
