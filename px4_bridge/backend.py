@@ -62,7 +62,7 @@ from .link import DEFAULT_URL, LinkError, MavLink
 from .offboard import (Interrupted, LeftOffboard, OffboardConfig, OffboardLoop, OffboardSession, ParamsRefused,
                        abort_for, flight_statuses, handover, make_abort, new_record)
 from . import environment
-from .params import OriginalsStore, ParamClient, ParamError
+from .params import OriginalsRefused, OriginalsStore, ParamClient, ParamError
 
 log = logging.getLogger(__name__)
 
@@ -154,10 +154,17 @@ class PX4Backend:
             return False
         return True
 
+    def params_left_changed(self) -> dict:
+        """The parameters not (yet) confirmed back at their originals (name -> original)."""
+        return {} if self.originals is None else self.originals.snapshot()
+
     def close(self):
-        """Restore any parameters still pending (see :meth:`restore_params`), then close the link."""
+        """Restore any parameters still pending (see :meth:`restore_params`), wait out the
+        autosave the restore started (so the next tool cannot write into it), close the link."""
         if self.link is not None:
             self.restore_params(wait=True)
+            if self._alive(self.link):
+                self._client(self.link).settle()
             self.link.close()
             self.link = None
 
@@ -188,7 +195,10 @@ class PX4Backend:
         except LinkError as e:
             raise BackendError(f"px4: {e}") from None
         cfg = self.cfg
-        params = self._client(link)
+        try:
+            params = self._client(link)
+        except OriginalsRefused as e:   # a stale or foreign originals file in the run dir: nothing written
+            raise BackendError(f"px4: {e}") from None
         airframe = self.vehicle or artefact.vehicle
         loop = OffboardLoop(link, artefact, cfg, params, airframe)
         aux = artefact if (artefact.is_policy or artefact.gains.shape[0] == 1) else replace(artefact,

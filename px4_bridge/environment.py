@@ -70,19 +70,29 @@ def prepare(link, params, cfg, tasks, truth: bool, seed: int = 0) -> FlightEnvir
     return env
 
 
-def wait_ready(env: FlightEnvironment, link, tol: float = 0.05, timeout: float = 15.0):
+def wait_ready(env: FlightEnvironment, link, tol_xy: float = 0.05, tol_z: float = 0.15, timeout: float = 15.0):
     """With the mocap source: wait (bounded, vehicle s) until PX4's estimate agrees with the
-    truth within ``tol`` m (EKF2 switched sources); returns the latest estimate."""
+    truth within ``tol_xy`` m horizontally and ``tol_z`` m vertically (EKF2 switched sources);
+    returns the latest estimate. The mocap's frame is reset first (:meth:`MocapSource.reset`)."""
     if env.mocap is None:
         return link.estimate
+    env.mocap.reset()   # every EKF2 parameter is in now: have EKF2 take the mocap's height, not keep a bias
 
     def fused():
         est, tr = link.estimate, link.truth
-        return est is not None and tr is not None and float(np.linalg.norm(est.p - tr.p)) < tol
+        if est is None or tr is None:
+            return False
+        d = est.p - tr.p
+        return float(np.hypot(d[0], d[1])) < tol_xy and abs(float(d[2])) < tol_z
     try:
-        link.wait_for(fused, timeout, f"PX4's estimate within {tol * 100:.0f} cm of the mocap source")
+        link.wait_for(fused, timeout, f"PX4's estimate within {tol_xy * 100:.0f} cm (horizontal) and "
+                                      f"{tol_z * 100:.0f} cm (vertical) of the mocap source")
     except LinkError as e:
-        raise make_abort(ParamsRefused, f"EKF2 did not take the mocap source: {e}") from None
-    log.info("px4: EKF2 on the mocap source (estimate %.1f mm from truth)",
-             1e3 * float(np.linalg.norm(link.estimate.p - link.truth.p)))
+        est, tr = link.estimate, link.truth
+        gap = "no estimate or truth" if est is None or tr is None else \
+            f"estimate − truth {np.round(1e3 * (est.p - tr.p), 1).tolist()} mm"
+        raise make_abort(ParamsRefused, f"EKF2 did not take the mocap source: {e} ({gap})") from None
+    d = link.estimate.p - link.truth.p
+    log.info("px4: EKF2 on the mocap source (estimate %.1f mm horizontally, %.1f mm vertically from the truth)",
+             1e3 * float(np.hypot(d[0], d[1])), 1e3 * float(d[2]))
     return link.estimate

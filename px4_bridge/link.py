@@ -53,7 +53,7 @@ M = mavutil.mavlink
 
 MSG_IDS = {"HEARTBEAT": 0, "ATTITUDE": 30, "ATTITUDE_QUATERNION": 31, "LOCAL_POSITION_NED": 32,
            "GPS_GLOBAL_ORIGIN": 49, "ATTITUDE_TARGET": 83, "HIL_STATE_QUATERNION": 115,
-           "EXTENDED_SYS_STATE": 245, "ODOMETRY": 331}
+           "EXTENDED_SYS_STATE": 245, "ODOMETRY": 331, "AUTOPILOT_VERSION": 148}
 
 # The message types ``MavLink._handle`` uses; on a UDP server link (``udpin:``, PX4's offboard
 # port) every other type is dropped on its header before pymavlink decodes it (``decode="used"``):
@@ -61,7 +61,8 @@ MSG_IDS = {"HEARTBEAT": 0, "ATTITUDE": 30, "ATTITUDE_QUATERNION": 31, "LOCAL_POS
 # handful, and decoding them all cost 9-16 % of a core in Python. Dropped types are still
 # counted (``MavLink.counts``, from the header), so ``message_rates`` sees them.
 WANTED = frozenset(MSG_IDS[n] for n in ("HEARTBEAT", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "GPS_GLOBAL_ORIGIN",
-                                        "HIL_STATE_QUATERNION", "EXTENDED_SYS_STATE", "ODOMETRY")) | frozenset(
+                                        "HIL_STATE_QUATERNION", "EXTENDED_SYS_STATE", "ODOMETRY",
+                                        "AUTOPILOT_VERSION")) | frozenset(
     (22, 77, 253))  # PARAM_VALUE, COMMAND_ACK, STATUSTEXT
 
 
@@ -286,7 +287,7 @@ class MavLink:
 
     def _handle(self, msg):
         mtype = msg.get_type()
-        if mtype == "BAD_DATA":
+        if mtype == "BAD_DATA" or mtype.startswith("UNKNOWN_"):  # pymavlink gives these system 0
             return
         sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
         if self.target_system is None:

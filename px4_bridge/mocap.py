@@ -80,12 +80,20 @@ class MocapSource:
         self.ages = []            # s, vehicle now − truth sample time, at each send (where known)
         self._last_t = None
         self._on = False
+        self.reset_counter = 0
 
     def start(self) -> "MocapSource":
         if not self._on:
             self.link.add_listener(self._on_message)
             self._on = True
         return self
+
+    def reset(self):
+        """Tell EKF2 the mocap frame was reset (``ODOMETRY.reset_counter`` + 1): once vision is its
+        height reference, EKF2 then resets its position and height to the mocap's and drops the
+        height bias it had estimated when vision fusion started before ``EKF2_HGT_REF`` said
+        vision (measured on SIH: a 6–11 cm vertical offset that stayed until this reset)."""
+        self.reset_counter = (self.reset_counter + 1) % 256
 
     def stop(self):
         if self._on:
@@ -100,14 +108,19 @@ class MocapSource:
             return
         self._last_t = tr.t_rx
         p = tr.p + self.rng.normal(0.0, self.noise_pos, 3)
+        # EKF2 v1.16 keeps a global altitude and reads an external-vision height as minus the
+        # altitude (resetAltitudeTo(-z), ev_height_control.cpp): so z goes out as −(m AMSL), the
+        # local NED z shifted by the estimator origin's altitude; x, y stay local NED
+        frame = self.link.truth_frame
+        p[2] -= frame.proj.alt0 if frame.proj is not None else 0.0
         phi = self.rng.normal(0.0, self.noise_att, 3)
         R = tr.R @ exp_so3(phi)
         cov = [float("nan")] + [0.0] * 20   # NaN first: "unknown", EKF2 takes the parameters
         nan = float("nan")
         try:
             self.link.send("odometry", 0, M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, *map(float, p),
-                           [float(x) for x in R_to_quat(R)], nan, nan, nan, nan, nan, nan, cov, cov, 0,
-                           M.MAV_ESTIMATOR_TYPE_VISION, 100)
+                           [float(x) for x in R_to_quat(R)], nan, nan, nan, nan, nan, nan, cov, cov,
+                           self.reset_counter, M.MAV_ESTIMATOR_TYPE_VISION, 100)
         except Exception as e:  # the link closing under the listener; the EKF then times the source out
             log.debug("mocap send failed: %s", e)
             return

@@ -83,7 +83,7 @@ class OffboardConfig:
     prestream_s: float = 0.5          # s of setpoints before asking for OFFBOARD
     command_timeout: float = 0.5      # s per COMMAND_LONG try
     command_retries: int = 3
-    param_rate_hz: float = 20.0       # PARAM_SET rate limit
+    param_rate_hz: float = 50.0       # PARAM_SET rate limit (a rates-mode flight's set fits one 0.2 s burst)
     param_timeout: float = 0.5        # s per PARAM_SET try
     param_retries: int = 5
     stream_gains: str = "auto"        # "auto": in attitude mode with a policy; "on"; "off"

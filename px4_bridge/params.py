@@ -1,17 +1,27 @@
-"""PX4 parameters: confirmed, rate-limited, restored; and the k_R, k_Ω -> MC_* mapping.
+"""PX4 parameters: confirmed, paced, restored until read back; and the k_R, k_Ω -> MC_* mapping.
 
 :class:`ParamClient` sets parameters the way MAVProxy does: one PARAM_SET at a time,
 spaced by ``1 / rate_hz``, each confirmed by the PARAM_VALUE PX4 answers with (same name,
-value equal to the float32 that was sent) and resent on a timeout or a mismatch. A value
-PX4 already holds (read, or confirmed earlier) is not sent again. Before a parameter is
-first changed its current value is read and remembered in an :class:`OriginalsStore`,
-which writes it to a small JSON file *before* the PARAM_SET goes out (so a bridge killed
-with -9 leaves the originals on disk: ``python -m px4_bridge.restore <file>`` writes them
-back); :meth:`ParamClient.restore` writes every remembered value back (also on ``with``
-exit), logs each one, and removes the file once nothing is left to restore. A store shared
-by several clients (one per flight) keeps the *first* original of each name, so a flight
-that starts while an earlier one's changes are still on the vehicle never takes those
-changes for originals.
+value equal to the float32 that was sent) and resent on a timeout or a mismatch. It only
+sets the parameters the bridge owns (:data:`OWNED`: the MC_* gains and what the setpoint
+modes depend on), finite and inside PX4's ranges. A value PX4 already holds (read, or
+confirmed earlier) is not sent again; a PARAM_SET that was not confirmed makes the value
+unknown (it may have reached the vehicle). Writes go out in short bursts with quiet gaps
+between them, so that none arrives while PX4 saves its parameters (``param_pacing.py``).
+
+Originals: before a parameter is first changed its current value is read and remembered in
+an :class:`OriginalsStore`, which writes it, with the vehicle's identity
+(``vehicle_identity.py``), to a small JSON file *before* the PARAM_SET goes out (so a bridge
+killed with -9 leaves the originals on disk: ``python -m px4_bridge.restore <file>`` writes
+them back). :meth:`ParamClient.restore` (also on ``with`` exit) trusts nothing it cached: it
+reads every remembered parameter back from the vehicle, writes back those that differ and
+reads them again, until the vehicle's value equals the original; it logs each one, and
+removes the file only once every one is confirmed back (the rest are logged by name,
+vehicle value and original, and stay in the file). A store shared by several clients (one
+per flight) keeps the *first* original of each name, so a flight that starts while an
+earlier one's changes are still on the vehicle never takes those changes for originals. A
+file left by an earlier session is used only on the vehicle it was written for
+(:class:`OriginalsRefused` otherwise, before anything is sent).
 
 Gain mapping (derivation; frames body FRD, gains per axis). PX4's inner loops are
 
@@ -73,6 +83,7 @@ for SIH, which DESIGN §8 measured to within 2 %).
 """
 from __future__ import annotations
 
+import collections
 import itertools
 import json
 import logging
@@ -82,12 +93,15 @@ import struct
 import tempfile
 import threading
 import time
+import weakref
 from typing import Dict, Optional, Union
 
 import numpy as np
 
 from . import px4
-from .link import M, LinkTimeout, MavLink
+from .link import M, LinkError, LinkTimeout, MavLink
+from .param_pacing import BURST_S, QUIET_S, PacingStalled, WritePacer
+from .vehicle_identity import VehicleIdentity, identify
 
 log = logging.getLogger(__name__)
 
@@ -215,7 +229,47 @@ def _f32(v: float) -> float:
     return struct.unpack("<f", struct.pack("<f", float(v)))[0]
 
 
-ORIGINALS_FORMAT = "px4-bridge-originals/1"
+def _equal(got: float, want: float) -> bool:
+    """Whether PX4 holds ``want``: equal as the float32 PX4 stores (integers exactly)."""
+    return _f32(got) == _f32(want)
+
+
+# Every parameter the bridge may change, and so the only ones an originals file may name:
+# the MC_* gains :func:`mc_gains` maps to (either mode) and what each mode depends on
+# (:func:`mode_params`). ``ParamClient.set`` refuses any other name, and so do the
+# originals files (``read_originals``, ``python -m px4_bridge.restore``).
+OWNED = frozenset(ATT_P + RATE_P + RATE_I + RATE_D + RATE_FF + RATE_K + px4.MOCAP_PARAMS) | frozenset(
+    n for values in MODE_PARAMS.values() for n in values)
+assert OWNED <= set(px4.PARAMS), sorted(OWNED - set(px4.PARAMS))
+
+
+class OriginalsRefused(ParamError, ValueError):
+    """An originals file (or a value) the bridge must not apply: written for another vehicle,
+    naming parameters the bridge does not own, or holding values PX4 would not take; the
+    message is one line naming the file and what is wrong."""
+
+
+def value_problem(name: str, value) -> Optional[str]:
+    """Why ``value`` may not be written to ``name`` (None: it may): not a parameter the
+    bridge owns (:data:`OWNED`), not a finite number, outside PX4's range (``px4.PARAMS``),
+    or not an integer for an integer parameter."""
+    if name not in OWNED:
+        return f"{name} is not a parameter the bridge owns"
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
+            or not math.isfinite(float(value)):
+        return f"{name} must be a finite number, got {value!r}"
+    spec, v = px4.PARAMS[name], float(value)
+    if (spec.lo is not None and v < spec.lo) or (spec.hi is not None and v > spec.hi):
+        lo = "-inf" if spec.lo is None else f"{spec.lo:g}"
+        hi = "inf" if spec.hi is None else f"{spec.hi:g}"
+        return f"{name}={v:g} is outside PX4's range [{lo}, {hi}]"
+    if spec.is_int and v != round(v):
+        return f"{name}={v:g} must be an integer"
+    return None
+
+
+ORIGINALS_FORMAT = "px4-bridge-originals/2"
+READABLE_FORMATS = ("px4-bridge-originals/1", ORIGINALS_FORMAT)  # /1: no autopilot type or uid recorded
 _STORE_IDS = itertools.count()
 
 
@@ -223,26 +277,48 @@ class OriginalsStore:
     """The original values of the parameters changed on one vehicle, mirrored to ``path``.
 
     The file (JSON, written atomically: temporary file, fsync, rename) holds ``format``,
-    ``url``, ``system``/``component`` of the autopilot, ``pid`` and ``params`` {name: value};
-    it exists exactly while some parameter is changed and not yet restored. An existing
-    file at an explicit ``path`` is loaded on creation (a previous session that did not
-    finish): its values stay the originals. ``path`` None: a fresh file name in the
-    temporary folder. Thread-safe."""
+    ``url``, the vehicle's identity (``system``, ``component``, ``autopilot``,
+    ``vehicle_type``, ``uid``: ``vehicle_identity.VehicleIdentity``), ``pid``, ``time`` and
+    ``params`` {name: value}; it exists exactly while some parameter may be changed and is
+    not confirmed back. An existing file at an explicit ``path`` is loaded on creation (a
+    previous session that did not finish): it must pass :func:`read_originals` and every
+    value PX4's range (else :class:`OriginalsRefused`), and its values stay the originals,
+    but only once :meth:`check` found the connected vehicle to be the one it was written
+    for. ``path`` None: a fresh file name in the temporary folder.
 
-    def __init__(self, path: Optional[str] = None):
+    ``pacer``: the ``param_pacing.WritePacer`` every ``ParamClient`` on this store shares
+    (one vehicle, one autosave schedule), made by the first client. ``force`` (``python -m
+    px4_bridge.restore --force``): values outside PX4's ranges and an identity that does not
+    match are warned about instead of refused. Thread-safe."""
+
+    def __init__(self, path: Optional[str] = None, force: bool = False):
         if path is None:  # a fresh name: a default store never takes another session's file for its own
             path = os.path.join(tempfile.gettempdir(), f"px4_bridge-originals-{os.getpid()}-{next(_STORE_IDS)}-"
                                 f"{int(time.time() * 1e3)}.json")
         self.path = os.path.abspath(path)
-        self.meta = {}
+        self.url: Optional[str] = None
+        self.identity: Optional[VehicleIdentity] = None   # the vehicle the originals were read from
         self.values: Dict[str, float] = {}
+        self.loaded = False                               # the values came from an existing file
+        self.refused: Optional[str] = None                # why this store refuses the connected vehicle
+        self.pacer = None
+        self._checked = None                              # (weakref to the link, system, component) checked
+        self.force = bool(force)
         self._lock = threading.RLock()
         if os.path.exists(self.path):
             data = read_originals(self.path)
-            self.values, self.meta = dict(data["params"]), {k: data.get(k) for k in ("url", "system", "component")}
+            bad = [p for p in (value_problem(k, v) for k, v in sorted(data["params"].items())) if p]
+            if bad and force:
+                log.warning("%s: %s; applying it anyway (--force)", self.path, "; ".join(bad))
+            elif bad:
+                raise OriginalsRefused(f"{self.path}: {'; '.join(bad)}; nothing was changed (python -m "
+                                       f"px4_bridge.restore --force {self.path} applies the values anyway)")
+            self.values, self.url, self.loaded = dict(data["params"]), data.get("url"), True
+            self.identity = VehicleIdentity.from_dict(data)
             if self.values:
-                log.warning("px4: %s holds the originals of %d parameter(s) a previous session left changed (%s); "
-                            "they are kept as the originals and restored at the end", self.path, len(self.values),
+                log.warning("px4: %s holds the originals of %d parameter(s) a previous session left changed on %s "
+                            "(%s); once the vehicle is checked to be that one, they are kept as the originals and "
+                            "restored at the end", self.path, len(self.values), self.identity.describe(),
                             ", ".join(sorted(self.values)))
 
     def __contains__(self, name) -> bool:
@@ -255,16 +331,60 @@ class OriginalsStore:
         with self._lock:
             return dict(self.values)
 
-    def remember(self, name: str, value: float, link=None):
+    def checked(self, link) -> bool:
+        c = self._checked
+        return c is not None and c[0]() is link and c[1:] == (link.target_system, link.target_component)
+
+    def check(self, connected: VehicleIdentity, link=None, force: Optional[bool] = None):
+        """Raise :class:`OriginalsRefused` unless the originals held were recorded on
+        ``connected`` (nothing held or recorded yet: nothing to check). A refusal empties
+        the store in memory only (nothing of it is ever written to this vehicle) and keeps
+        the file for the vehicle it belongs to; ``force`` (default: the store's) logs a
+        warning and goes on."""
+        force = self.force if force is None else force
+        with self._lock:
+            if self.refused is not None:
+                raise OriginalsRefused(self.refused)
+            rec = self.identity
+            if self.values and rec is not None and not rec.matches(connected):
+                msg = f"{self.path} was written for {rec.describe()}, but the autopilot connected is " \
+                      f"{connected.describe()}"
+                if not force:
+                    self.refused = (f"{msg}; nothing was changed and the file is kept (python -m px4_bridge.restore "
+                                    f"--force {self.path} applies it to this one)")
+                    self.values = {}
+                    raise OriginalsRefused(self.refused)
+                log.warning("%s; applying it anyway (--force)", msg)
+            elif self.values and rec is None:
+                if not force:
+                    self.refused = (f"{self.path} records no vehicle identity; nothing was changed and the file is "
+                                    f"kept (python -m px4_bridge.restore --force {self.path} applies it)")
+                    self.values = {}
+                    raise OriginalsRefused(self.refused)
+                log.warning("%s records no vehicle identity; applying it anyway (--force)", self.path)
+            if link is not None:
+                self._checked = (weakref.ref(link), link.target_system, link.target_component)
+
+    def remember(self, name: str, value: float, identity: Optional[VehicleIdentity] = None,
+                 url: Optional[str] = None):
         """Record ``name``'s original (unless one is recorded) and write the file; returns
         only once the file is on disk."""
+        self.remember_many({name: value}, identity, url)
+
+    def remember_many(self, values: Dict[str, float], identity: Optional[VehicleIdentity] = None,
+                      url: Optional[str] = None):
+        """:meth:`remember` for several names, one file write. ``identity`` / ``url``: the
+        vehicle they were read from (recorded with the first originals)."""
         with self._lock:
-            if name in self.values:
+            if self.refused is not None:
+                raise OriginalsRefused(self.refused)
+            new = {k: float(v) for k, v in values.items() if k not in self.values}
+            if not new:
                 return
-            self.values[name] = float(value)
-            if link is not None and not self.meta.get("url"):
-                self.meta = {"url": link.url, "system": link.target_system, "component": link.target_component}
-            first = len(self.values) == 1
+            first = not self.values
+            if self.identity is None and identity is not None:
+                self.identity, self.url = identity, url
+            self.values.update(new)
             self._write()
         if first:
             log.info("px4: originals of the parameters changed are kept in %s (after a crash: python -m "
@@ -284,8 +404,8 @@ class OriginalsStore:
             return
         folder = os.path.dirname(self.path)
         os.makedirs(folder, exist_ok=True)
-        data = {"format": ORIGINALS_FORMAT, "url": self.meta.get("url"), "system": self.meta.get("system"),
-                "component": self.meta.get("component"), "pid": os.getpid(), "time": time.time(),
+        ident = (self.identity or VehicleIdentity()).to_dict()
+        data = {"format": ORIGINALS_FORMAT, "url": self.url, **ident, "pid": os.getpid(), "time": time.time(),
                 "params": self.values}
         fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-originals-", suffix=".json")
         try:
@@ -301,19 +421,30 @@ class OriginalsStore:
 
 
 def read_originals(path: str) -> dict:
-    """Read and check an originals file; ``ValueError`` naming the file on any problem."""
+    """Read and check an originals file: its format, ``params`` mapping only names the bridge
+    owns (:data:`OWNED`) to finite numbers, identity fields of the right types. Raises
+    :class:`OriginalsRefused` (a ``ValueError``) naming the file on any problem. PX4's ranges
+    are checked by the caller (:func:`value_problem`)."""
     try:
         with open(path) as f:
             data = json.load(f)
     except (OSError, ValueError) as e:
-        raise ValueError(f"{path}: not a readable originals file ({e})") from None
-    if not isinstance(data, dict) or data.get("format") != ORIGINALS_FORMAT:
-        raise ValueError(f"{path}: not a {ORIGINALS_FORMAT} file")
+        raise OriginalsRefused(f"{path}: not a readable originals file ({e})") from None
+    if not isinstance(data, dict) or data.get("format") not in READABLE_FORMATS:
+        raise OriginalsRefused(f"{path}: not a {ORIGINALS_FORMAT} file")
     params = data.get("params")
     if not isinstance(params, dict) or not all(isinstance(k, str) and isinstance(v, (int, float))
                                                and not isinstance(v, bool) and math.isfinite(v)
                                                for k, v in params.items()):
-        raise ValueError(f"{path}: params must map names to finite numbers")
+        raise OriginalsRefused(f"{path}: params must map names to finite numbers")
+    foreign = sorted(k for k in params if k not in OWNED)
+    if foreign:
+        raise OriginalsRefused(f"{path}: names parameters the bridge does not own: {', '.join(foreign)}; nothing was "
+                               f"changed (the bridge only ever changes {', '.join(sorted(OWNED))})")
+    try:
+        VehicleIdentity.from_dict(data)
+    except ValueError as e:
+        raise OriginalsRefused(f"{path}: {e}") from None
     return data
 
 
@@ -321,23 +452,79 @@ class ParamClient:
     """Set/get PX4 parameters over ``link`` (module docstring). Thread-safe.
 
     ``originals``: an :class:`OriginalsStore`, a file path for one, or None (a store in the
-    temporary folder). ``original`` is a snapshot of the values waiting to be restored."""
+    temporary folder); a store loaded from a file that was written for another vehicle is
+    refused here (:class:`OriginalsRefused`, before anything is sent). ``original`` is a
+    snapshot of the values waiting to be restored.
+
+    Every PARAM_SET goes out through the store's ``param_pacing.WritePacer`` (bursts of
+    ``burst_s`` at most, ``quiet_s`` from one burst's first write to the next write: PX4's
+    autosave runs 0.3-2 s after a change and must not meet a write; see ``param_pacing``),
+    on ``clock`` (``now()`` in vehicle s; default the link's clock, i.e. the bridge's
+    ``time_scale``); ``pacer`` gives one explicitly. The first client of a store makes its
+    pacer. Reads are only rate-limited (``rate_hz``), like every message."""
 
     def __init__(self, link: MavLink, *, rate_hz: float = 20.0, timeout: float = 0.5, retries: int = 5,
-                 originals: Union[OriginalsStore, str, None] = None):
+                 originals: Union[OriginalsStore, str, None] = None, clock=None, burst_s: float = BURST_S,
+                 quiet_s: float = QUIET_S, pacer: Optional[WritePacer] = None):
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        if not timeout > 0 or isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+            raise ValueError(f"timeout must be > 0 s and retries an integer >= 0, got {timeout}, {retries!r}")
         self.link, self.period, self.timeout, self.retries = link, 1.0 / rate_hz, timeout, retries
         self.store = originals if isinstance(originals, OriginalsStore) else OriginalsStore(originals)
-        self.current: Dict[str, float] = {}
+        if pacer is None:
+            with self.store._lock:
+                if self.store.pacer is None:
+                    self.store.pacer = WritePacer(clock or link.clock, burst_s, quiet_s, sleep=link.clock.sleep)
+                pacer = self.store.pacer
+        self.pacer = pacer
+        self.current: Dict[str, float] = {}   # what the vehicle last said it holds (cleared by an unconfirmed write)
+        self.not_restored: Dict[str, tuple] = {}  # after restore(): name -> (vehicle's value or None, original)
+        self.identity: Optional[VehicleIdentity] = None
+        self._asked_uid = False
         self.sent = self.resent = self.skipped = 0
         self._lock = threading.RLock()
         self._last_send = -math.inf
+        self._rtts = collections.deque(maxlen=8)  # s, round trips of the last answered requests (bridge clock)
+        if link.target_system is not None:
+            self._check_vehicle()
 
     @property
     def original(self) -> Dict[str, float]:
         return self.store.snapshot()
 
+    # -- the vehicle ---------------------------------------------------------------------------
+    def _identity(self, want_uid: bool) -> VehicleIdentity:
+        if self.identity is None or (want_uid and not self._asked_uid):
+            self.identity = identify(self.link, want_uid=want_uid, timeout=self.timeout)
+            self._asked_uid |= want_uid
+        return self.identity
+
+    def _check_vehicle(self):
+        """Refuse (:class:`OriginalsRefused`) a store whose originals belong to another vehicle."""
+        store = self.store
+        if store.checked(self.link) or (not len(store) and store.refused is None):
+            return
+        rec = store.identity
+        store.check(self._identity(want_uid=rec is not None and rec.uid is not None), self.link)
+
+    def wait_disarmed(self, timeout: float = 30.0) -> None:
+        """Block until a HEARTBEAT that arrived after this call says disarmed (its base_mode's
+        MAV_MODE_FLAG_SAFETY_ARMED clear; an acked DISARM alone is not enough); raises
+        ``link.LinkTimeout`` after ``timeout`` vehicle s. (After a write made while armed, the
+        pacer itself keeps the quiet gap before the first write once disarmed: a board that
+        saves to flash saves then.)"""
+        link = self.link
+        with link._cv:
+            n0 = link.counts.get("HEARTBEAT", 0)
+
+        def disarmed():
+            hb = link._last.get("HEARTBEAT")
+            return link.counts.get("HEARTBEAT", 0) > n0 and hb is not None and \
+                not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+        link.wait_for(disarmed, timeout, "a HEARTBEAT saying disarmed")
+
+    # -- messages ------------------------------------------------------------------------------
     def _pace(self):
         clock = self.link.clock
         clock.sleep(self._last_send + self.period - clock.now())
@@ -348,21 +535,29 @@ class ParamClient:
             e = self.link.params.get(name)
             return e if e is not None and e[2] > seq0 else None
         try:
-            return self.link.wait_for(got, self.timeout, f"PARAM_VALUE {name}")[0]
+            v = self.link.wait_for(got, self.timeout, f"PARAM_VALUE {name}")[0]
         except LinkTimeout:
             return None
+        self._rtts.append(self.link.clock.now() - self._last_send)
+        return v
+
+    def _read_once(self, name: str) -> tuple:
+        """One PARAM_REQUEST_READ: ``(value or None, whether anything at all came from the
+        vehicle meanwhile)``."""
+        self._pace()
+        seq0 = self.link._seq
+        self.link.send("param_request_read", self.link.target_system, self.link.target_component, name.encode(), -1)
+        v = self._wait_value(name, seq0)
+        if v is not None:
+            self.current[name] = v
+        return v, v is not None or self.link._seq != seq0
 
     def get(self, name: str) -> float:
         """Read ``name`` (PARAM_REQUEST_READ, retried); raises :class:`ParamError`."""
         with self._lock:
             for _ in range(self.retries + 1):
-                self._pace()
-                seq0 = self.link._seq
-                self.link.send("param_request_read", self.link.target_system, self.link.target_component,
-                               name.encode(), -1)
-                v = self._wait_value(name, seq0)
+                v, _ = self._read_once(name)
                 if v is not None:
-                    self.current[name] = v
                     return v
             raise ParamError(f"no PARAM_VALUE for {name} after {self.retries + 1} requests")
 
@@ -372,83 +567,150 @@ class ParamClient:
         is_int = spec is not None and spec.is_int
         return is_int, (float(round(value)) if is_int else _f32(value))
 
-    @staticmethod
-    def _same(got: float, want: float) -> bool:
-        return math.isclose(got, want, rel_tol=1e-6, abs_tol=1e-9)
+    def _send_set(self, name: str, want: float, is_int: bool) -> int:
+        """One PARAM_SET, when the pacer lets it go; returns the link's message count before it."""
+        self._pace()
+        try:
+            self.pacer.before_write(armed=bool(self.link.armed), lead=max(self._rtts, default=0.0))
+        except PacingStalled as e:
+            raise ParamError(f"{name} not sent: {e}") from None
+        seq0 = self.link._seq
+        if is_int:
+            wire, ptype = struct.unpack("<f", struct.pack("<i", int(want)))[0], M.MAV_PARAM_TYPE_INT32
+        else:
+            wire, ptype = want, M.MAV_PARAM_TYPE_REAL32
+        self.link.send("param_set", self.link.target_system, self.link.target_component, name.encode(), wire, ptype)
+        self._last_send = self.link.clock.now()
+        self.sent += 1
+        return seq0
 
+    # -- setting ---------------------------------------------------------------------------------
     def set(self, name: str, value: float) -> float:
-        """Set ``name`` and return the confirmed value. A value PX4 already holds is not sent;
-        before the first change the original is read and stored (on disk) first."""
-        is_int, want = self._wire(name, value)
+        """Set ``name`` and return the confirmed value (see :meth:`set_many`)."""
+        return self.set_many({name: value})[name]
+
+    def set_many(self, values: Dict[str, float]) -> Dict[str, float]:
+        """Set each parameter and return the confirmed values. Only names the bridge owns
+        (:data:`OWNED`), finite and inside PX4's range (else :class:`ParamError`, nothing
+        sent). Every value not known is read first; a value PX4 already holds is not sent;
+        the originals of the others are on disk before the first PARAM_SET; then the writes,
+        each confirmed (PARAM_VALUE, resent on a timeout or a mismatch), in bursts."""
+        wants = {}
+        for name, value in values.items():
+            problem = value_problem(name, value)
+            if problem:
+                raise ParamError(f"not set: {problem}")
+            wants[name] = self._wire(name, float(value))
         with self._lock:
-            held = self.current.get(name)
-            if held is None:
-                held = self.get(name)
-            if self._same(held, want):
-                self.skipped += 1
-                log.debug("PARAM %s already %g: not sent", name, want)
-                return held
-            self.store.remember(name, held, self.link)  # on disk before the PARAM_SET (no-op if recorded)
-            return self._write(name, want, is_int)
+            self._check_vehicle()
+            held = {n: self.current[n] if n in self.current else self.get(n) for n in wants}
+            todo = [n for n in wants if not _equal(held[n], wants[n][1])]
+            for n in wants:
+                if n not in todo:
+                    self.skipped += 1
+                    log.debug("PARAM %s already %g: not sent", n, wants[n][1])
+            if todo:
+                ident = self._identity(want_uid=True) if self.store.identity is None else None
+                self.store.remember_many({n: held[n] for n in todo}, ident, self.link.url)  # on disk first
+            return {n: self._write(n, wants[n][1], wants[n][0]) if n in todo else held[n] for n in wants}
 
     def _write(self, name: str, want: float, is_int: bool) -> float:
+        self.current.pop(name, None)  # the PARAM_SET may reach the vehicle unconfirmed: unknown until it says
         for attempt in range(self.retries + 1):
-            self._pace()
-            seq0 = self.link._seq
-            if is_int:
-                wire, ptype = struct.unpack("<f", struct.pack("<i", int(want)))[0], M.MAV_PARAM_TYPE_INT32
-            else:
-                wire, ptype = want, M.MAV_PARAM_TYPE_REAL32
-            self.link.send("param_set", self.link.target_system, self.link.target_component, name.encode(),
-                           wire, ptype)
-            self.sent += 1
+            seq0 = self._send_set(name, want, is_int)
             self.resent += attempt > 0
             got = self._wait_value(name, seq0)
-            if got is not None and self._same(got, want):
+            if got is not None:
                 self.current[name] = got
-                return got
+                if _equal(got, want):
+                    return got
             log.debug("PARAM_SET %s=%g: %s (try %d)", name, want,
                       "no answer" if got is None else f"vehicle has {got:g}", attempt + 1)
         raise ParamError(f"could not set {name} to {want:g}: not confirmed after {self.retries + 1} tries")
 
-    def set_many(self, values: Dict[str, float]) -> Dict[str, float]:
-        return {k: self.set(k, v) for k, v in values.items()}
-
+    # -- restoring -------------------------------------------------------------------------------
     def restore(self) -> list:
-        """Write back every remembered original (each logged); returns the names that failed
-        (logged too, with the file that still holds them)."""
-        failed, done = [], []
+        """Give the vehicle back every remembered original; returns the names that are not
+        back (each logged with the vehicle's value and the original, and kept in the file).
+
+        Nothing the bridge believes is trusted (a PARAM_SET whose PARAM_VALUE was lost may
+        have changed the vehicle): each parameter is read (PARAM_REQUEST_READ), written back
+        where the vehicle's value differs from the original (paced, as every write), and read
+        again, until the read-back equals the original as PX4 stores it (float32); only then
+        is it forgotten (the file goes with the last one). ``retries`` + 1 writes per
+        parameter at most; a read that gets nothing at all from the vehicle (no message of
+        any type within ``timeout``) ends it. (It does not wait for the quiet gap after its
+        last burst: this bridge's next write waits for it anyway; :meth:`settle` before handing
+        the vehicle to another tool.)"""
         with self._lock:
-            for name, v in sorted(self.store.snapshot().items()):
-                is_int, want = self._wire(name, v)
-                held = self.current.get(name)
-                if held is not None and self._same(held, want):
-                    self.store.forget(name)
-                    continue
-                if failed and self.link.estimate_age() > 1.0:  # the link is down: do not wait out every name
-                    failed.append(name)
-                    continue
-                try:
-                    self._write(name, want, is_int)
-                    self.store.forget(name)
-                    done.append(f"{name}={want:g}" + ("" if held is None else f" (was {held:g})"))
-                except (ParamError, OSError, RuntimeError) as e:
-                    log.error("could not restore %s to %g: %s", name, v, e)
-                    failed.append(name)
+            originals = self.store.snapshot()
+            if not originals:
+                self.not_restored = {}
+                return []
+            try:
+                self._check_vehicle()
+            except OriginalsRefused as e:
+                log.error("px4: %s", e)
+                self.not_restored = {n: (None, v) for n, v in originals.items()}
+                return sorted(originals)
+            wants = {n: self._wire(n, v) for n, v in originals.items()}
+            pending, seen, v0, done, dead = set(originals), {}, {}, [], None
+            try:
+                for attempt in range(self.retries + 2):
+                    for name in sorted(pending):
+                        v, alive = self._read_once(name)
+                        if not alive:
+                            dead = f"nothing came from the vehicle for {self.timeout:g} s"
+                            break
+                        if v is None:
+                            continue
+                        seen[name] = v
+                        if _equal(v, wants[name][1]):
+                            pending.discard(name)
+                            self.store.forget(name)
+                            if attempt:
+                                done.append(f"{name}={wants[name][1]:g} (was {v0[name]:g})" if name in v0
+                                            else f"{name}={wants[name][1]:g}")
+                    if attempt == 0:
+                        v0 = dict(seen)
+                    if dead or not pending or attempt == self.retries + 1:
+                        break
+                    for name in sorted(pending):
+                        if name in seen:  # known to differ; unknown ones are read again first
+                            seq0 = self._send_set(name, wants[name][1], wants[name][0])
+                            got = self._wait_value(name, seq0)
+                            if got is not None:
+                                self.current[name] = got
+            except (ParamError, LinkError, OSError) as e:
+                dead = str(e)
+            self.not_restored = {n: (seen.get(n), originals[n]) for n in pending}
         if done:
-            log.info("px4: parameters restored: %s", ", ".join(done))
-        if failed:
-            log.error("px4: parameters NOT restored: %s; their originals are in %s (python -m px4_bridge.restore %s)",
-                      ", ".join(failed), self.store.path, self.store.path)
-        elif done:
-            log.info("px4: every changed parameter is back to its original")
-        return failed
+            log.info("px4: parameters restored (read back): %s", ", ".join(done))
+        for name in sorted(pending):
+            got = seen.get(name)
+            log.error("px4: %s NOT back: the vehicle has %s, its original is %g", name,
+                      "an unknown value (no answer)" if got is None else f"{got:g}", originals[name])
+        if pending:
+            log.error("px4: %d parameter(s) NOT restored%s; their originals are in %s (python -m px4_bridge.restore "
+                      "%s)", len(pending), f" ({dead})" if dead else "", self.store.path, self.store.path)
+        else:
+            log.info("px4: every changed parameter is back to its original (read back from the vehicle)")
+        return sorted(pending)
+
+    def settle(self):
+        """Wait (bounded) until the quiet gap after the last burst has passed, so that whatever
+        writes next (another tool, a next session) cannot meet the save it started."""
+        try:
+            self.pacer.settle()
+        except PacingStalled as e:
+            log.warning("px4: %s", e)
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.restore()
+        self.settle()
 
 
 class GainStreamer:
@@ -456,8 +718,10 @@ class GainStreamer:
 
     ``update(kR, kW)`` is cheap (called at the policy's 20 Hz); the thread sends only the
     parameters whose mapped value moved by more than ``deadband`` (relative), through the
-    confirming, rate-limited :class:`ParamClient`, so PX4 lags the policy by the time a
-    confirmed set takes (≈ 6 parameters / ``rate_hz``).
+    confirming, rate-limited, paced :class:`ParamClient`, so PX4 lags the policy by the time a
+    confirmed set takes (≈ 6 parameters / ``rate_hz`` within one burst) and, when the last
+    burst is younger than ``quiet_s`` (2.5 s: PX4's autosave, ``param_pacing``), by up to that
+    gap: PX4 follows a policy at most one burst per 2.5 s.
     """
 
     def __init__(self, client: ParamClient, vehicle, mode: str, deadband: float = 0.05):
@@ -489,6 +753,8 @@ class GainStreamer:
                 self._target = None
             want, _ = mc_gains(kR, kW, self.vehicle, self.mode)
             for name, v in want.items():
+                if self._stop:  # a paced write may wait seconds: never write after stop() (restore follows)
+                    return
                 cur = self.client.current.get(name)
                 if cur is not None and abs(v - cur) <= self.deadband * max(abs(cur), 1e-6):
                     continue

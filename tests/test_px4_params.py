@@ -45,10 +45,10 @@ def test_set_confirm_and_restore(pair):
     peer, link = pair
     with ParamClient(link) as pc:
         assert pc.set("MC_ROLL_P", 7.25) == 7.25 and peer.params["MC_ROLL_P"] == 7.25
-        assert pc.set("COM_OBL_RC_ACT", 4) == 4.0 and peer.params["COM_OBL_RC_ACT"] == 4.0  # int32, bytewise
-        assert pc.original == {"MC_ROLL_P": 6.5, "COM_OBL_RC_ACT": 0.0}
+        assert pc.set("MC_BAT_SCALE_EN", 1) == 1.0 and peer.params["MC_BAT_SCALE_EN"] == 1.0  # int32, bytewise
+        assert pc.original == {"MC_ROLL_P": 6.5, "MC_BAT_SCALE_EN": 0.0}
         assert pc.get("MC_ROLL_P") == 7.25
-    assert peer.params["MC_ROLL_P"] == 6.5 and peer.params["COM_OBL_RC_ACT"] == 0.0 and not pc.original
+    assert peer.params["MC_ROLL_P"] == 6.5 and peer.params["MC_BAT_SCALE_EN"] == 0.0 and not pc.original
 
 
 def test_retries_through_packet_loss(pair):
@@ -114,16 +114,23 @@ def test_mismatch_is_retried_and_a_stuck_value_fails(pair, monkeypatch):
     t0 = time.monotonic()
     with pytest.raises(ParamError, match="MC_PITCH_P"):
         pc.set("MC_PITCH_P", 9.0)
-    assert time.monotonic() - t0 < 3.0
+    assert time.monotonic() - t0 < 3.0 + pc.pacer.quiet_s  # 4 tries of 0.3 s, after the gap the first write left
 
 
-def test_unknown_parameter_fails_within_its_timeout(pair):
-    _, link = pair
+def test_unknown_parameter_fails_within_its_timeout_and_only_owned_ones_are_set(pair):
+    peer, link = pair
     pc = ParamClient(link, timeout=0.2, retries=2)
     t0 = time.monotonic()
     with pytest.raises(ParamError, match="NOT_A_PARAM"):
-        pc.set("NOT_A_PARAM", 1.0)
-    assert time.monotonic() - t0 < 2.0 and not pc.original
+        pc.get("NOT_A_PARAM")  # PX4 does not answer for a name it does not have: 3 requests of 0.2 s
+    assert time.monotonic() - t0 < 2.0
+    for name, value, why in (("NOT_A_PARAM", 1.0, "not a parameter the bridge owns"),
+                             ("COM_OF_LOSS_T", 60.0, "not a parameter the bridge owns"),
+                             ("MC_ROLLRATE_P", float("nan"), "finite"), ("MC_ROLLRATE_P", 0.9, r"range \[0.01, 0.5\]"),
+                             ("MC_BAT_SCALE_EN", 0.5, "integer")):
+        with pytest.raises(ParamError, match=why):
+            pc.set(name, value)
+    assert not pc.original and peer.param_sets == {} and peer.params["COM_OF_LOSS_T"] == 1.0
 
 
 def test_rate_limit(pair):
@@ -185,7 +192,8 @@ def test_gain_streamer_follows_a_policy_and_skips_small_changes(pair):
     want, _ = mc_gains([4.0, 4.0, 2.0], [0.5, 0.5, 0.35], SIH_QUADX, "attitude")
     try:
         gs.update([4.0, 4.0, 2.0], [0.5, 0.5, 0.35])
-        link.wait_for(lambda: gs.updates >= len(want), 3.0, "every mapped gain sent once")
+        # bounded, not timed: the writes go in bursts with 2.5 s gaps (param_pacing), more of them on a busy machine
+        link.wait_for(lambda: gs.updates >= len(want), 30.0, "every mapped gain sent once")
         assert all(abs(peer.params[k] - v) < 1e-5 for k, v in want.items())
         n = gs.updates
         gs.update([4.04, 4.0, 2.0], [0.5, 0.5, 0.35])  # 1 %: inside the deadband, nothing is sent

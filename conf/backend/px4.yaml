@@ -34,7 +34,8 @@ backend:
   max_late_fraction: 0.5          # of the last second's ticks late -> the companion cannot keep up -> hold
   command_timeout: 0.5            # s per COMMAND_LONG try
   command_retries: 3
-  param_rate_hz: 20.0             # PARAM_SET rate limit; each set is confirmed by PARAM_VALUE
+  param_rate_hz: 50.0             # PARAM_SET rate limit; each set is confirmed by PARAM_VALUE; writes go
+                                  # in 0.2 s bursts 2.5 s apart (PX4's autosave: params.py)
   param_timeout: 0.5              # s per PARAM_SET try
   param_retries: 5
   stream_gains: auto              # MC_* follow a policy's gains in attitude mode (auto | on | off)

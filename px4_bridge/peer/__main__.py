@@ -26,6 +26,11 @@ def main(argv=None):
     ap.add_argument("--clock-stop", action="append", nargs=2, type=float, default=[], metavar=("T", "D"),
                     help="at vehicle time T s stand still for D s (wall s at time scale 1), clock and telemetry included "
                          "(a lockstep SITL starved of CPU; repeatable)")
+    ap.add_argument("--drop", action="append", default=[], metavar="DIR,TYPE[,skip=N][,count=N][,FIELD=VALUE]",
+                    help="drop chosen messages exactly, e.g. out,PARAM_VALUE,skip=1,param_id=MC_ROLLRATE_P "
+                         "(DIR in: from the companion, out: to it; repeatable)")
+    ap.add_argument("--uid", type=lambda v: int(v, 0), default=None, help="board uid in AUTOPILOT_VERSION (0x...)")
+    ap.add_argument("--autosave-s", type=float, default=None, help="s one parameter autosave lasts")
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -35,9 +40,14 @@ def main(argv=None):
         params = {k: float(v) for k, v in (s.split("=", 1) for s in a.param)}
     except ValueError:
         ap.error("--param takes NAME=VALUE")
-    peer = Px4Peer(a.remote_port, a.local_port, time_scale=a.time_scale, rate_hz=a.rate, loss=a.loss, delay=a.delay,
-                   jitter=a.jitter, seed=a.seed, boot_delay=a.boot_delay, est_bias=tuple(a.est_bias),
-                   params=params, duration=a.duration, clock_stops=[tuple(x) for x in a.clock_stop])
+    extra = {k: v for k, v in (("uid", a.uid), ("autosave_s", a.autosave_s)) if v is not None}
+    try:
+        peer = Px4Peer(a.remote_port, a.local_port, time_scale=a.time_scale, rate_hz=a.rate, loss=a.loss,
+                       delay=a.delay, jitter=a.jitter, seed=a.seed, boot_delay=a.boot_delay, est_bias=tuple(a.est_bias),
+                       params=params, duration=a.duration, clock_stops=[tuple(x) for x in a.clock_stop],
+                       drops=a.drop, **extra)
+    except ValueError as e:
+        ap.error(str(e))
     try:
         peer.run()
     except KeyboardInterrupt:

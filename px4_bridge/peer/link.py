@@ -9,8 +9,9 @@ reorders packets); ``mute_downlink`` / ``mute_uplink`` drop everything one way. 
 (direction, message type) draws its losses from its own RNG seeded from ``seed``, and the
 jitter from another, so whether the k-th PARAM_SET is lost depends only on ``seed`` and k,
 never on how much telemetry the timing of the run let through before it. :meth:`drop`
-removes chosen messages exactly (e.g. "the first PARAM_SET of MC_ROLL_P"), for tests that
-must not depend on chance at all. Times are vehicle seconds of the peer's clock.
+removes chosen messages exactly (e.g. "the first PARAM_SET of MC_ROLL_P"; from the command
+line ``--drop out,PARAM_VALUE,skip=1,param_id=MC_ROLLRATE_P``: :meth:`drop_spec`), for tests
+that must not depend on chance at all; each message a rule drops is logged. Times are vehicle seconds of the peer's clock.
 """
 from __future__ import annotations
 
@@ -51,6 +52,31 @@ class PeerEndpoint:
         self.mute_downlink = self.mute_uplink = False
         self.stats = {"sent": 0, "received": 0, "dropped_out": 0, "dropped_in": 0, "foreign": 0, "dropped_rule": 0}
 
+    def drop_spec(self, spec: str):
+        """:meth:`drop` from a command-line ``spec`` (:meth:`check_drop_spec`)."""
+        direction, msg_type, count, skip, fields = self.check_drop_spec(spec)
+        self.drop(direction, msg_type, count, skip, **fields)
+
+    @staticmethod
+    def check_drop_spec(spec: str) -> tuple:
+        """``(direction, type, count, skip, fields)`` of ``spec`` =
+        ``DIR,TYPE[,skip=N][,count=N][,FIELD=VALUE...]``, e.g. ``out,PARAM_VALUE,skip=1,param_id=MC_ROLLRATE_P``
+        (the first PARAM_VALUE of that name after one goes through); a VALUE that reads as a
+        number is compared as one. ``ValueError`` naming the spec."""
+        parts = [p.strip() for p in str(spec).split(",")]
+        if len(parts) < 2 or not all("=" in p for p in parts[2:]):
+            raise ValueError(f"--drop takes DIR,TYPE[,skip=N][,count=N][,FIELD=VALUE...], got {spec!r}")
+        kw = {}
+        for p in parts[2:]:
+            k, v = p.split("=", 1)
+            kw[k] = _number(v)
+        count, skip = kw.pop("count", 1), kw.pop("skip", 0)
+        if not (isinstance(count, int) and count >= 1 and isinstance(skip, int) and skip >= 0):
+            raise ValueError(f"--drop: count must be an integer >= 1 and skip >= 0, got {spec!r}")
+        if parts[0] not in ("in", "out") or not parts[1]:
+            raise ValueError(f"--drop: DIR must be in or out and TYPE a message type, got {spec!r}")
+        return parts[0], parts[1], count, skip, kw
+
     def drop(self, direction: str, msg_type: str, count: int = 1, skip: int = 0, **fields):
         """Drop ``count`` messages of ``msg_type`` going ``direction`` ("in": from the companion,
         "out": to it) whose ``fields`` match (e.g. ``param_id="MC_ROLL_P"``), after letting
@@ -70,6 +96,9 @@ class PeerEndpoint:
                     return False
                 r["dropped"] += 1
                 self.stats["dropped_rule"] += 1
+                log.info("peer: dropped %s %s %s (rule %d of %d)", "to the companion" if direction == "out" else
+                         "from the companion", msg.get_type(), " ".join(f"{k}={v}" for k, v in r["fields"].items()),
+                         r["dropped"], r["count"])
                 return True
         return False
 
@@ -153,6 +182,15 @@ class PeerEndpoint:
 
     def close(self):
         self.sock.close()
+
+
+def _number(v: str):
+    for kind in (int, float):
+        try:
+            return kind(v)
+        except ValueError:
+            pass
+    return v
 
 
 def _field(msg, name: str):

@@ -47,7 +47,14 @@ RAW_MESSAGES = {"CURRENT_MODE": (436, 9), "AVAILABLE_MODES": (435, 46), "LINK_NO
 MAX_RATES = {"ODOMETRY": 125.0}
 MSG_NAMES = {0: "HEARTBEAT", 30: "ATTITUDE", 31: "ATTITUDE_QUATERNION", 32: "LOCAL_POSITION_NED",
              49: "GPS_GLOBAL_ORIGIN", 83: "ATTITUDE_TARGET", 115: "HIL_STATE_QUATERNION",
-             245: "EXTENDED_SYS_STATE", 331: "ODOMETRY"}
+             148: "AUTOPILOT_VERSION", 245: "EXTENDED_SYS_STATE", 331: "ODOMETRY"}
+# AUTOPILOT_VERSION as PX4 v1.16.0 answers MAV_CMD_REQUEST_MESSAGE(148): MAVLink 2, float params,
+# param/command/mission protocols (the capability bits the bridge could ask about), version 1.16.0 release
+AUTOPILOT_CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                          | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                          | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                          | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+FLIGHT_SW_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255  # major.minor.patch, 255 = FIRMWARE_VERSION_TYPE_OFFICIAL
 _IDS = {c.msgname: i for i, c in M.mavlink_map.items()}
 MSG_NAMES.update({_IDS[n] if n in _IDS else RAW_MESSAGES[n][0]: n for n in PX4_STREAMS})
 NAN21 = [float("nan")] * 21
@@ -124,6 +131,9 @@ def emit(peer, name: str):
         base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if peer.armed else 0)
         peer._send("heartbeat", M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, base, px4.pack_custom_mode(*peer.mode),
                    M.MAV_STATE_ACTIVE if peer.armed else M.MAV_STATE_STANDBY)
+    elif name == "AUTOPILOT_VERSION":  # the board's unique id: uid (uint64), uid2 (18 bytes, 0 = unset)
+        peer._send("autopilot_version", AUTOPILOT_CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8,
+                   [0] * 8, 0, 0, int(peer.uid), [0] * 18)
     elif name == "EXTENDED_SYS_STATE":
         ls = M.MAV_LANDED_STATE_ON_GROUND if peer.landed else (
             M.MAV_LANDED_STATE_LANDING if peer.mode_name == "AUTO.LAND" else M.MAV_LANDED_STATE_IN_AIR)

@@ -7,7 +7,12 @@ It speaks the subset of DESIGN.md §8 over real UDP on 127.0.0.1 only (``link.py
   SET_MESSAGE_INTERVAL, REQUEST_MESSAGE);
 * the parameter protocol (PARAM_REQUEST_LIST / _READ, PARAM_SET answered by PARAM_VALUE,
   integers encoded bytewise) with the MC_* / MPC_* / COM_* names, defaults and ranges of
-  ``px4.PARAMS`` (PX4 stores what it is sent; the ranges are not enforced);
+  ``px4.PARAMS`` (PX4 stores what it is sent; the ranges are not enforced), and PX4's
+  parameter autosave (``src/lib/parameters/autosave.cpp``, v1.16): a change schedules a save
+  300 ms later, at most one save per 2 s, each lasting ``autosave_s``; a PARAM_SET that
+  arrives during a save makes it fail (PX4 retries it; on a lockstep SITL that retry hung the
+  simulator): logged as a warning and kept in ``save_conflicts``, the saves in ``saves``;
+* AUTOPILOT_VERSION on MAV_CMD_REQUEST_MESSAGE, with the board's ``uid``;
 * SET_ATTITUDE_TARGET with PX4's type_mask semantics (attitude unless bit 128; body rates
   only if neither bit 1 nor bit 2; thrust unless bit 64; a thrust-only message updates the
   thrust of the current setpoint) and SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED);
@@ -24,6 +29,8 @@ It speaks the subset of DESIGN.md §8 over real UDP on 127.0.0.1 only (``link.py
   messages/s of ~29 types (``telemetry.PX4_STREAMS``);
 * PX4's yaw-torque low-pass (``MC_YAW_TQ_CUTOFF``, 2 Hz by default) on the rate
   controller's output (``control.RateControl``), in every mode;
+* PX4's takeoff handling in AUTO.LOITER / AUTO.LAND: landed, the vehicle stays on the ground
+  at idle thrust (MPC_THR_MIN) unless the hold point is over 20 cm above it;
 * optionally the clock stops of a lockstep SITL starved of CPU (``clock_stops``: at each
   given vehicle time the whole vehicle, its clock and its telemetry stand still for the given
   seconds of the peer's ``Clock`` (wall seconds at time scale 1), as PX4 SITL SIH did for
@@ -65,6 +72,11 @@ log = logging.getLogger(__name__)
 
 SIH_HOME = (47.397742, 8.545594, 489.4)  # SIH_LOC_LAT0 / LON0 (deg), SIH_LOC_H0 (m AMSL)
 EST_PERIOD = 0.008  # s, EKF2 output period
+TAKEOFF_MIN_ALT = 0.2  # m: PX4 takes off from the ground only for a position setpoint this far above
+DEFAULT_UID = 0x5058_3450_4545_5201  # the peer's board uid (AUTOPILOT_VERSION.uid); any fixed value
+# PX4's parameter autosave (src/lib/parameters/autosave.cpp, v1.16): first change -> save 300 ms
+# later, rate-limited to one save per 2 s; AUTOSAVE_S is how long one save takes here
+AUTOSAVE_DELAY, AUTOSAVE_RATE_LIMIT, AUTOSAVE_S = 0.3, 2.0, 0.05
 
 
 class Px4Peer:
@@ -75,7 +87,16 @@ class Px4Peer:
                  jitter: float = 0.0, seed: int = 0, boot_delay: float = 0.0, start_position=(0.0, 0.0, 0.0),
                  start_yaw: float = 0.0, home=SIH_HOME, est_noise=(0.01, 0.002, 0.005, 0.01), est_bias=(0.0, 0.0, 0.0),
                  gyro_noise: float = 0.003, params: Optional[dict] = None, plant_params=None,
-                 duration: Optional[float] = None, px4_streams: bool = True, clock_stops=()):
+                 duration: Optional[float] = None, px4_streams: bool = True, clock_stops=(),
+                 uid: int = DEFAULT_UID, autosave_s: float = AUTOSAVE_S, drops=()):
+        if not (isinstance(uid, int) and 0 <= uid < 2 ** 64):
+            raise ValueError(f"uid must be an integer in [0, 2^64), got {uid!r}")
+        if not 0 < autosave_s < 2.0:
+            raise ValueError(f"autosave_s must be in (0, 2) s, got {autosave_s}")
+        self.uid, self.autosave_s = uid, float(autosave_s)
+        self.drops = list(drops)  # link.PeerEndpoint.drop_spec strings, applied when the endpoint opens
+        for spec in self.drops:  # checked now: a bad spec is a constructor error, not a failure later
+            PeerEndpoint.check_drop_spec(spec)
         if not 20.0 <= rate_hz <= 2000.0:
             raise ValueError(f"rate_hz must be in [20, 2000] Hz, got {rate_hz}")
         if start_position[2] != 0.0:
@@ -121,6 +142,9 @@ class Px4Peer:
         self.gcs_heartbeats = 0
         self.type_masks = {}     # SET_ATTITUDE_TARGET type_mask -> messages received
         self.param_sets = {}     # parameter name -> PARAM_SETs received
+        self.saves = []          # vehicle times at which a parameter autosave started
+        self.save_conflicts = [] # (t, name): PARAM_SETs that arrived during a save (the save failed)
+        self._save_at, self._saving_until, self._last_save, self._save_failed = None, -math.inf, -math.inf, False
         self.telemetry_enabled = True
         self.rates = default_rates(self.px4_streams)
         self.defaults = dict(self.rates)
@@ -138,6 +162,8 @@ class Px4Peer:
     def _open(self):
         self.ep = PeerEndpoint(self.remote_port, self.local_port, sysid=px4.PX4_SYSID, compid=px4.PX4_COMPID,
                                **self.faults)
+        for spec in self.drops:
+            self.ep.drop_spec(spec)
         self.plant = GroundedPlant(self.vehicle, self.plant_params)
         x0 = np.zeros(18)
         x0[0:3], x0[6:15] = self.start_position, R_from_yaw(self.start_yaw).reshape(9)
@@ -193,6 +219,7 @@ class Px4Peer:
                 for m in ep.poll(t):
                     if up:
                         self._on_message(m, t)
+                self._autosave(t)
                 self._commander(t, dt)
                 self.plant.step(self._control(dt), np.zeros(6), dt)
                 if k % est_every == 0:
@@ -355,13 +382,39 @@ class Px4Peer:
     def _param_set(self, m):
         name = m.param_id
         self.param_sets[name] = self.param_sets.get(name, 0) + 1
+        if self.t < self._saving_until:
+            self.save_conflicts.append((round(self.t, 3), name))
+            self._save_failed = True
+            log.warning("peer: PARAM_SET %s arrived during the parameter autosave that started at %.3f s: "
+                        "the save fails (PX4: param auto save failed)", name, self._last_save)
         if name not in self.params:
             return self._statustext(f"[pm] unknown param: {name}", M.MAV_SEVERITY_ERROR)
+        old = self.params[name]
         if px4.PARAMS[name].is_int:  # PX4 copies the 4 bytes: integers must come bytewise
             self.params[name] = float(struct.unpack("<i", struct.pack("<f", m.param_value))[0])
         else:
             self.params[name] = float(m.param_value)
+        if self.params[name] != old:
+            self._autosave_request(self.t)
         self._param_value(name)
+
+    def _autosave_request(self, t):
+        """``ParamAutosave::request``: a save 300 ms from now, or 2 s after the last one."""
+        if self._save_at is not None:
+            return
+        delay, since = AUTOSAVE_DELAY, t - self._last_save
+        if since < AUTOSAVE_RATE_LIMIT and AUTOSAVE_RATE_LIMIT > since + delay:
+            delay = AUTOSAVE_RATE_LIMIT - since
+        self._save_at = t + delay
+
+    def _autosave(self, t):
+        """``ParamAutosave::Run``: a save runs for ``autosave_s``; one a write met is retried."""
+        if self._save_failed and t >= self._saving_until:
+            self._save_failed = False
+            self._autosave_request(t)
+        if self._save_at is not None and t >= self._save_at:
+            self._save_at, self._last_save, self._saving_until = None, t, t + self.autosave_s
+            self.saves.append(round(t, 3))
 
     # -- setpoints --------------------------------------------------------------------------------
     def _signal(self, t, what):
@@ -452,9 +505,17 @@ class Px4Peer:
             pos_sp, vel_ff = self.hold[0].copy(), np.zeros(3)
             if self.mode_name == "AUTO.LAND":
                 pos_sp[2], vel_ff[2] = np.nan, self.params["MPC_LAND_SPEED"]
-            Rd, thrust = self.pos_ctl.update(p, v, pos_sp, vel_ff, np.full(3, np.nan), self.hold[1], dt,
-                                             self.landed)
-            q_d = R_to_quat(Rd)
+            if self.landed and not pos_sp[2] < p[2] - TAKEOFF_MIN_ALT:
+                # PX4's takeoff handling (FlightTask::_checkTakeoff, MulticopterPositionControl):
+                # landed, it takes off only for a setpoint over 20 cm above; until then the
+                # thrust is idle and the integrators reset. Without this, a hold point a few cm
+                # up (the estimate's noise at the switch) lifted the vehicle off on its own.
+                self.pos_ctl.reset()
+                q_d, thrust = R_to_quat(R_from_yaw(self.hold[1])), self.params["MPC_THR_MIN"]
+            else:
+                Rd, thrust = self.pos_ctl.update(p, v, pos_sp, vel_ff, np.full(3, np.nan), self.hold[1], dt,
+                                                 self.landed)
+                q_d = R_to_quat(Rd)
         if rates is None:
             rates = self.att_ctl.update(R, q_d, yaw_ff)
         torque_n = self.rate_ctl.update(W, rates, dt, self.landed)
