@@ -22,11 +22,20 @@ its ``_target_`` and used only through ``evaluation.backend.Backend.fly``. Outpu
 
 Exit codes: 0 done; 2 a user error found before anything flew (a bad value, a missing,
 unreadable, foreign or invalid artefact file: artefacts are read as plain data only, so a
-crafted one cannot run code; or no vehicle to fly), one log line naming the field or file;
-1 the grid stopped early (the backend lost its vehicle), 130 Ctrl-C: both after writing the
-report of the flights flown (``flights.csv`` status column says which ended how). Any other
-error is a bug and keeps its traceback. The backend's ``close()`` runs on every exit (the
-PX4 bridge restores the parameters it changed).
+crafted one cannot run code; a grid speed the vehicle cannot fly, a grid too large for memory;
+or no vehicle to fly), one log line naming the field or file; 1 the grid stopped early (the
+backend lost its vehicle), or some method flew no flight ``ok`` (every flight of it crashed or
+was aborted: there is nothing to compare), 130 Ctrl-C: these three after writing the report of
+the flights flown (``flights.csv`` status column says which ended how) and with one log line
+saying why. Any other error is a bug and keeps its traceback. The backend's ``close()`` runs on
+every exit (the PX4 bridge restores the parameters it changed).
+
+A Hydra multirun (``-m``) runs every job whatever an earlier one ended with (a failed job logs its
+one line, as above; a bug its traceback), then logs one summary line, ``multirun: <n> job(s) run,
+<k> failed: #<job> exit <code> (<overrides>): <why>; ...``, and exits with the failed jobs' code
+when they agree, 1 when they differ, 0 when none failed; ``<sweep dir>/multirun_summary.json``
+lists every job (overrides, run dir, exit code, why). Ctrl-C stops the multirun (exit 130).
+(``metatune_torch.multirun``.)
 """
 from __future__ import annotations
 
@@ -44,9 +53,10 @@ from omegaconf import DictConfig, OmegaConf
 
 from metatune_torch.artefact import Artefact, load_artefact
 from metatune_torch.evaluation.backend import BackendError
-from metatune_torch.evaluation.grid import METHODS, GridSpec, run_grid
+from metatune_torch.evaluation.grid import METHODS, GridSpec, check_grid, run_grid
 from metatune_torch.evaluation.report import write_report
 from metatune_torch.gains import DEFAULT_GAINS
+from metatune_torch.multirun import Jobs
 from metatune_torch.tasks import SensorNoise
 from metatune_torch.vehicles import VehicleParams
 
@@ -93,16 +103,20 @@ def _instantiate(node, field: str):
 
 class Prepared:
     """Everything a grid needs, checked: see :func:`prepare`. (A plain class: tests load this
-    script by path, where a dataclass cannot resolve its annotations.)"""
+    script by path, where a dataclass cannot resolve its annotations.) ``vehicle``: the airframe
+    flown, that the references are built for (None: ``tasks.make_tasks``' default)."""
 
-    def __init__(self, spec: GridSpec, noise: SensorNoise, backend, artefacts: dict, labels: dict):
+    def __init__(self, spec: GridSpec, noise: SensorNoise, backend, artefacts: dict, labels: dict,
+                 vehicle: VehicleParams = None):
         self.spec, self.noise, self.backend, self.artefacts, self.labels = spec, noise, backend, artefacts, labels
+        self.vehicle = vehicle
 
 
 def prepare(cfg: DictConfig, output_dir: str) -> Prepared:
     """Check the config and read the artefacts, before anything flies. Every user error
     (a bad grid/noise/dt/threads value, a missing, unreadable, foreign or invalid artefact,
-    a bad backend setting) is a ``ValueError`` naming the field."""
+    a grid speed the vehicle cannot fly, a grid too large for memory, a bad backend setting)
+    is a ``ValueError`` naming the field."""
     threads = cfg.get("threads", 1)
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
@@ -123,19 +137,21 @@ def prepare(cfg: DictConfig, output_dir: str) -> Prepared:
     for m in METHODS:
         artefacts[m], labels[m] = load_method(cfg.get(CONFIG_KEYS[m]), m, vehicle, float(dt))
         log.info("%s: %s", m, labels[m])
+    check_grid(artefacts, spec, vehicle)
     if "_target_" not in cfg.backend:
         raise ValueError("backend: the backend config (conf/backend/<name>.yaml) must set _target_")
     backend = _instantiate(cfg.backend, "backend")
     if hasattr(backend, "set_run_dir"):
         backend.set_run_dir(output_dir)
-    return Prepared(spec, noise, backend, artefacts, labels)
+    return Prepared(spec, noise, backend, artefacts, labels, vehicle)
 
 
 def fly(prep: Prepared, progress: bool = True):
     """Fly the grid (``run_grid``); the backend is closed on every exit (``close()``, where it
     has one: the PX4 bridge gives back any parameter it still holds changed)."""
     try:
-        return run_grid(prep.backend, prep.artefacts, prep.spec, prep.noise, prep.labels, progress=progress)
+        return run_grid(prep.backend, prep.artefacts, prep.spec, prep.noise, prep.labels, progress=progress,
+                        vehicle=prep.vehicle)
     finally:
         close = getattr(prep.backend, "close", None)
         if close is not None:
@@ -160,27 +176,48 @@ def run(cfg: DictConfig, output_dir: str) -> dict:
     return report(cfg, prepare(cfg, output_dir), output_dir)
 
 
-@hydra.main(config_path="conf", config_name="evaluate", version_base="1.3")
-def main(cfg: DictConfig):
-    from hydra.core.hydra_config import HydraConfig
+def no_ok_flights(summary: dict) -> str:
+    """One line naming each method that flew no flight ``ok`` (with its statuses), or ''."""
+    counts = summary.get("status_counts", {})
+    bad = [m for m in METHODS if m in counts and not counts[m].get("ok")]
+    if not bad:
+        return ""
+    says = "; ".join(f"no flight of {m} flew ok (" + ", ".join(f"{n} of {sum(counts[m].values())} {st}"
+                                                             for st, n in sorted(counts[m].items())) + ")"
+                     for m in bad)
+    return f"{says}: nothing to compare; the report covers every flight (status column of flights.csv)"
 
-    out = HydraConfig.get().runtime.output_dir
+
+def evaluate(cfg: DictConfig, out: str) -> tuple:
+    """One job: check, fly, report. Returns ``(exit code, why)`` (module docstring; ``why`` is
+    the one line for the log, '' for exit 0); the final line goes to stdout."""
     try:
         prep = prepare(cfg, out)
-    except ValueError as e:  # a user error, before anything flew: one line, exit 2
-        log.error("%s", e)
-        sys.exit(2)
+    except ValueError as e:  # a user error, before anything flew
+        return 2, str(e)
     try:  # errors from here on are bugs (tracebacks), except these two
         summary = report(cfg, prep, out)
     except BackendError as e:  # nothing could be flown (e.g. no autopilot at the URL)
-        log.error("%s", e)
-        sys.exit(2)
+        return 2, str(e)
     print(summary["final_line"], flush=True)
     if summary.get("halted"):
         n = sum(1 for f in summary["flights"] if f["status"] != "aborted:not_flown")
-        log.error("grid incomplete: %s; the report covers the %d flight(s) flown (status column of flights.csv)",
-                  summary["halted"], n)
-        sys.exit(130 if "operator" in summary["halted"] else 1)
+        return (130 if "operator" in summary["halted"] else 1,
+                f"grid incomplete: {summary['halted']}; the report covers the {n} flight(s) flown "
+                "(status column of flights.csv)")
+    why = no_ok_flights(summary)
+    return (1, why) if why else (0, "")
+
+
+JOBS = Jobs(log)   # the jobs this process runs (one, or a multirun's): metatune_torch.multirun
+
+
+@hydra.main(config_path="conf", config_name="evaluate", version_base="1.3")
+def main(cfg: DictConfig):
+    """The Hydra task: :func:`evaluate`, recorded in ``JOBS``. It never raises ``SystemExit``
+    (that would end a multirun at its first failed job): the process exits after the last job
+    (``Jobs.exit``)."""
+    return JOBS.run(evaluate, cfg)
 
 
 def alias_argv(argv):
@@ -194,4 +231,4 @@ def alias_argv(argv):
 
 if __name__ == "__main__":
     sys.argv = sys.argv[:1] + alias_argv(sys.argv[1:])
-    main()
+    JOBS.exit(main)

@@ -104,7 +104,7 @@ def _bench(args, sitl) -> int:
     time_scale = args.time_scale if args.time_scale is not None else (args.speed_factor or 1.0)
     n_steps = max(1, int(round(args.duration / art.dt)))
     cells = [(float(v), 0, k) for k in args.kinds for v in args.speeds]
-    tasks = cell_tasks(cells, [0], n_steps, art.dt)
+    tasks = cell_tasks(cells, [0], n_steps, art.dt, vehicle=SIH_QUADX)
     # every control tick (OffboardConfig's default, 200 Hz, capped at 1/dt by the loop): a 10 ms
     # hold of a 5 ms controller's command cost the tuned policy half its margin on the peer
     rate = args.rate if args.rate else 1.0 / art.dt
@@ -190,17 +190,12 @@ def _save_log(folder: str, n: int, method: str, rep: int, idx, cells, fl) -> Non
 
 def _reach(tasks, vehicle) -> list:
     """Per task: ``(peak collective thrust N, peak tilt deg)`` the reference asks for with the
-    vehicle's mass, gravity and known linear drag (SIH_KDV), against ``4 max_rotor_thrust`` —
-    a cell above the rotors' range cannot be tracked by any controller (and leaves no torque
-    to steer)."""
+    vehicle's mass, gravity and known linear drag (``trajectories.reach``, the rule that sizes
+    the grid's curves), against ``4 max_rotor_thrust``."""
     from metatune_torch import layout as L
-    from metatune_torch.reference import flatness_thrust
-    a, v = tasks.ref[..., L.R_A].double(), tasks.ref[..., L.R_V].double()
-    f = flatness_thrust(a, vehicle.mass, vehicle.gravity, v=v, drag=vehicle.drag)[..., 0]
-    # tilt of the thrust vector from the world's vertical (its e3 part is m (g − a_z) − c_v v_z)
-    fz = vehicle.mass * (vehicle.gravity - a[..., 2]) - vehicle.drag * v[..., 2]
-    tilt = torch.rad2deg(torch.acos((fz / f).clamp(-1.0, 1.0)))
-    return [(float(f[i].max()), float(tilt[i].max())) for i in range(tasks.batch)]
+    from metatune_torch.trajectories.reach import peak_reach
+    f, tilt = peak_reach(tasks.ref[..., L.R_A], tasks.ref[..., L.R_V], vehicle)
+    return list(zip(f.tolist(), tilt.tolist()))
 
 
 def _r(xs) -> str:

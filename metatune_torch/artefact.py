@@ -6,26 +6,34 @@ shared artefact can never run code: a file holding anything else (a class, a fun
 ``__reduce__`` payload) is refused before any of it is built. Format ``metatune-artefact/2``::
 
     format        "metatune-artefact/2"
-    mode          training mode that produced it (adj_fixed, adj_adaptive, metatune, dt_*)
-    dt            control period, s (finite, > 0)
-    period_steps  control steps per gain interval / policy update (int >= 1)
+    mode          training mode that produced it (``MODES``: metatune holds a policy, the others
+                  gains; adj_fixed, dt_base and dt_fixed one gain vector, J = 1)
+    dt            control period, s, in ``DT_RANGE`` = [1e-4, 0.05] (10 kHz to 20 Hz)
+    period_steps  control steps per gain interval / policy update, int in [1, MAX_PERIOD_STEPS]
     feature_scales  policy.FeatureScales fields (finite, > 0)
-    vehicle       VehicleParams fields;  eso  ESOShape fields
+    vehicle       VehicleParams fields;  eso  ESOShape fields (each validated by its class)
     bounds        {"lo": [18], "hi": [18]} the gain bounds the gains / policy live in
     gains         (J, 18) float tensor, a gain schedule (J = 1: fixed gains), or None
-    policy        None, or {"state_dict": {name: tensor}, "in_features": int, "hidden": int}
+    policy        None, or {"state_dict": {name: tensor}, "in_features": int, "hidden": int}:
+                  in_features = policy.N_FEATURES (the features the flown loop computes), hidden in
+                  [1, MAX_HIDDEN], every tensor of GainPolicy's shape for them (checked before
+                  any module is built, so a declared size costs nothing)
     loop          the loop-model options the flown controller must reproduce
-                  (``closed_loop.loop_settings``): str keys, values bool/int/float/str/None
-                  or nested lists/dicts of those, floats finite; stored, never interpreted here
+                  (``closed_loop.loop_settings`` / ``flight_modules``; the keys loop_settings writes,
+                  each optional): ``limits`` None or a dict of ``controller.ControllerLimits`` fields
+                  (in their ranges), ``motor_lag`` and ``eso_saturation`` bools, ``rate_limit`` a
+                  number in [0, 1] (fraction of a gain's span per policy update)
     config        the resolved training config (plain data), for provenance
 
-:func:`load_artefact` validates every value (finite, gains inside ``bounds``, dt > 0,
-shapes) and names the caller's label (``baseline`` / ``policy``), the file and the field
-in its ``ValueError``. ``metatune-artefact/1`` files (no ``loop``) are refused: re-export
-them from their run's ``checkpoint.pt``.
+:func:`load_artefact` validates every value (the ranges above, finite, gains inside ``bounds``,
+shapes; a file larger than ``MAX_FILE_BYTES`` is not read) and names the caller's label
+(``baseline`` / ``policy``), the file and the field in its one-line ``ValueError``.
+``metatune-artefact/1`` files (no ``loop``) are refused: re-export them from their run's
+``checkpoint.pt``.
 """
 from __future__ import annotations
 
+import functools
 import math
 import os
 import re
@@ -35,15 +43,28 @@ from typing import Optional
 
 import torch
 
+from .controller import ControllerLimits
 from .gains import GAIN_NAMES, GainBounds
 from .observer import ESOShape
-from .policy import FeatureScales, GainPolicy, metatune_features
+from .policy import N_FEATURES, FeatureScales, GainPolicy, metatune_features
 from .vehicles import VehicleParams
 
 FORMAT = "metatune-artefact/2"
 TMP_PREFIX, TMP_SUFFIX = ".tmp-", ".pt"   # atomic_save's temporary files (removed on the next start)
 KEYS = ("format", "mode", "dt", "period_steps", "feature_scales", "vehicle", "eso", "bounds", "gains", "policy",
         "loop", "config")
+# the modes train.py exports (training.trainer.MODES; tests/test_trust_eval_cli.py checks they agree)
+POLICY_MODES = ("metatune",)
+FIXED_MODES = ("adj_fixed", "dt_base", "dt_fixed")                        # one gain vector, J = 1
+SCHEDULE_MODES = ("adj_adaptive", "dt_adaptive_history", "dt_adaptive_ctg")  # J >= 1 intervals
+MODES = POLICY_MODES + FIXED_MODES + SCHEDULE_MODES
+DT_RANGE = (1e-4, 0.05)        # s: 10 kHz to 20 Hz (the policy's own rate: no attitude loop runs slower)
+MAX_PERIOD_STEPS = 10_000
+MAX_HIDDEN = 4096              # policy hidden units (the paper's 128; 4096 is 0.3 M weights)
+MAX_FILE_BYTES = 256 << 20     # a 4096-unit policy is ~1.3 MB; anything this large is not an artefact
+_POLICY_SHAPES = {"lo": lambda i, h: (18,), "span": lambda i, h: (18,), "net.0.weight": lambda i, h: (h, i),
+                  "net.0.bias": lambda i, h: (h,), "net.2.weight": lambda i, h: (18, h),
+                  "net.2.bias": lambda i, h: (18,)}
 
 
 def atomic_save(obj, path: str):
@@ -65,12 +86,16 @@ def atomic_save(obj, path: str):
         raise
 
 
-def safe_load(path: str, what: str):
+def safe_load(path: str, what: str, max_bytes: Optional[int] = None):
     """``torch.load(path, weights_only=True)``: plain data only. Anything else in the file
-    (classes, functions, a pickle payload) and any truncated/corrupt file raise a
-    one-line ``ValueError`` naming ``what`` and the file; nothing in it is executed."""
+    (classes, functions, a pickle payload), any truncated/corrupt file and (``max_bytes``) a file
+    larger than that raise a one-line ``ValueError`` naming ``what`` and the file; nothing in it
+    is executed."""
     if not os.path.isfile(path):
         raise ValueError(f"{what}: no such file {path!r}")
+    if max_bytes is not None and os.path.getsize(path) > max_bytes:
+        raise ValueError(f"{what}: {path!r} is {os.path.getsize(path)} bytes, more than the {max_bytes} a file of "
+                         "this kind can be; refused unread")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - every failure here is a bad file, reported as such
@@ -113,6 +138,75 @@ def check_plain(value, name: str, finite: bool = True, depth: int = 0):
 
 def _real(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+@functools.lru_cache(maxsize=1)
+def loop_keys() -> tuple:
+    """The keys of an artefact's ``loop``: what ``closed_loop.loop_settings`` writes (asked of
+    the default loop, so the two never drift apart)."""
+    from .closed_loop import ClosedLoop, loop_settings
+    return tuple(loop_settings(ClosedLoop.default()))
+
+
+def check_loop(loop, vehicle: VehicleParams, dt: float, eso: ESOShape) -> None:
+    """Raise ``ValueError`` "loop...." unless ``loop`` is what ``closed_loop.flight_modules``
+    builds the flown modules from: keys of :func:`loop_keys` (each optional), ``limits`` None or
+    ``ControllerLimits`` fields in their ranges, ``motor_lag`` / ``eso_saturation`` bools,
+    ``rate_limit`` in [0, 1], and whatever else ``flight_modules`` checks (it is called)."""
+    if not isinstance(loop, dict):
+        raise ValueError(f"loop must be a dict with keys from {list(loop_keys())}, got {type(loop).__name__}")
+    check_plain(loop, "loop", finite=True)
+    unknown = sorted(set(loop) - set(loop_keys()))
+    if unknown:
+        raise ValueError(f"loop: unknown field(s) {unknown} (known: {list(loop_keys())})")
+    known = [f.name for f in fields(ControllerLimits)]
+    lim = loop.get("limits")
+    if lim is not None:
+        if not isinstance(lim, dict):
+            raise ValueError(f"loop.limits must be null (no limits) or a dict of ControllerLimits fields {known}, "
+                             f"got {type(lim).__name__} {lim!r}"[:300])
+        bad = sorted(set(lim) - set(known))
+        if bad:
+            raise ValueError(f"loop.limits: unknown field(s) {bad} (known: {known})")
+        try:
+            ControllerLimits(**lim)
+        except (TypeError, ValueError) as e:
+            msg = str(e)
+            raise ValueError(msg.replace("controller.", "loop.limits.", 1) if msg.startswith("controller.")
+                             else f"loop.limits: {msg}") from None
+    for k in ("motor_lag", "eso_saturation"):
+        if k in loop and not isinstance(loop[k], bool):
+            raise ValueError(f"loop.{k} must be true or false, got {loop[k]!r}")
+    rl = loop.get("rate_limit", 0.0)
+    if not (_real(rl) and 0 <= rl <= 1):
+        raise ValueError(f"loop.rate_limit must be a number in [0, 1] (fraction of a gain's span per policy "
+                         f"update; 0 = none), got {rl!r}")
+    from .closed_loop import flight_modules
+    try:  # the flown modules themselves (and any setting checked only there)
+        flight_modules(vehicle, dt, eso, loop)
+    except (TypeError, ValueError) as e:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ValueError(msg if msg.startswith("loop") else f"loop: {msg}") from None
+
+
+def check_mode(mode, is_policy: Optional[bool] = None, intervals: int = 1) -> None:
+    """Raise ``ValueError`` unless ``mode`` is one of ``MODES`` and (``is_policy`` given) fits what
+    the file holds: a policy for ``POLICY_MODES``, gains otherwise, ``intervals`` = J = 1 for
+    ``FIXED_MODES``."""
+    if not isinstance(mode, str) or mode not in MODES:
+        raise ValueError(f"mode must be one of {list(MODES)} (the train.py modes), got {mode!r}")
+    if is_policy is None:
+        return
+    if is_policy != (mode in POLICY_MODES):
+        what = "a policy" if is_policy else "gains"
+        raise ValueError(f"mode {mode!r} exports {'a policy' if mode in POLICY_MODES else 'gains'}, but the "
+                         f"file holds {what}")
+    if mode in FIXED_MODES and intervals != 1:
+        raise ValueError(f"mode {mode!r} exports one gain vector (J = 1), got a schedule of J = {intervals}")
 
 
 @dataclass
@@ -177,8 +271,13 @@ class Artefact:
             raise ValueError(f"mode must be a non-empty string, got {self.mode!r}")
         if not (_real(self.dt) and math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"dt must be a finite number > 0 s, got {self.dt!r}")
-        if isinstance(self.period_steps, bool) or not isinstance(self.period_steps, int) or self.period_steps < 1:
-            raise ValueError(f"period_steps must be an integer >= 1, got {self.period_steps!r}")
+        lo, hi = DT_RANGE
+        if not lo <= self.dt <= hi:
+            raise ValueError(f"dt must lie in [{lo:g}, {hi:g}] s (a control rate of {1 / hi:g} to {1 / lo:g} Hz), "
+                             f"got {self.dt!r}")
+        if not (_int(self.period_steps) and 1 <= self.period_steps <= MAX_PERIOD_STEPS):
+            raise ValueError(f"period_steps must be an integer in [1, {MAX_PERIOD_STEPS}] (control steps per gain "
+                             f"interval), got {self.period_steps!r}")
         for f in fields(self.feature_scales):
             v = getattr(self.feature_scales, f.name)
             if not (_real(v) and math.isfinite(v) and v > 0):
@@ -189,9 +288,7 @@ class Artefact:
                 raise ValueError(f"eso.{f.name} must be a finite number, got {v!r}")
         if not isinstance(self.vehicle, VehicleParams):
             raise ValueError(f"vehicle must be VehicleParams, got {type(self.vehicle).__name__}")
-        if not isinstance(self.loop, dict):
-            raise ValueError(f"loop must be a dict, got {type(self.loop).__name__}")
-        check_plain(self.loop, "loop", finite=True)
+        check_loop(self.loop, self.vehicle, self.dt, self.eso)
         if not isinstance(self.config, dict):
             raise ValueError(f"config must be a dict, got {type(self.config).__name__}")
         check_plain(self.config, "config", finite=False)
@@ -230,8 +327,13 @@ class Artefact:
                 "loop": self.loop, "config": self.config}
 
     def save(self, path: str, label: str = "artefact"):
-        """Validate, then write atomically (plain data only, see the module docstring)."""
+        """Validate (as :func:`load_artefact` will, the mode too), then write atomically (plain
+        data only, see the module docstring)."""
         self.validate(label)
+        try:
+            check_mode(self.mode, self.is_policy, 0 if self.gains is None else self.gains.shape[0])
+        except ValueError as e:
+            raise ValueError(f"{label}: {e}") from None
         atomic_save(self.to_dict(), path)
 
 
@@ -248,6 +350,29 @@ def _sub(cls, d, name: str):
     unknown = sorted(set(d) - known)
     if unknown:
         raise ValueError(f"{name}: unknown field(s) {unknown}")
+    for f in fields(cls):  # the type of each value, from its default, before the class sees it
+        if f.name not in d or not isinstance(f.default, (int, float, str, tuple)):
+            continue
+        v, ok = d[f.name], True
+        if isinstance(f.default, bool):
+            ok = isinstance(v, bool)
+        elif isinstance(f.default, (int, float)):
+            ok = _real(v) and math.isfinite(v)
+        elif isinstance(f.default, str):
+            ok = isinstance(v, str)
+        elif isinstance(f.default, tuple):
+            ok = isinstance(v, (list, tuple)) and len(v) == len(f.default) and all(
+                _real(x) and math.isfinite(x) for x in v)
+        if not ok:
+            if isinstance(f.default, bool):
+                want = "true or false"
+            elif isinstance(f.default, str):
+                want = "a string"
+            elif isinstance(f.default, tuple):
+                want = f"a list of {len(f.default)} finite numbers"
+            else:
+                want = "a finite number"
+            raise ValueError(f"{name}.{f.name} must be {want}, got {v!r}"[:300])
     try:
         return cls(**d)
     except (TypeError, ValueError) as e:
@@ -272,6 +397,7 @@ def from_dict(d) -> Artefact:
         raise ValueError(f"missing field(s) {missing}")
     if not _real(d["dt"]):
         raise ValueError(f"dt must be a number of seconds, got {d['dt']!r}")
+    check_mode(d["mode"])
     vehicle = _sub(VehicleParams, d["vehicle"], "vehicle")
     eso = _sub(ESOShape, d["eso"], "eso")
     scales = _sub(FeatureScales, d["feature_scales"], "feature_scales")
@@ -295,15 +421,31 @@ def from_dict(d) -> Artefact:
     if p is not None:
         if not isinstance(p, dict) or set(p) != {"state_dict", "in_features", "hidden"}:
             raise ValueError("policy must be {'state_dict', 'in_features', 'hidden'}")
-        for k in ("in_features", "hidden"):
-            v = p[k]
-            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 1_000_000:
-                raise ValueError(f"policy.{k} must be an integer >= 1, got {v!r}")
+        n_in, hidden = p["in_features"], p["hidden"]
+        if not (_int(n_in) and n_in == N_FEATURES):
+            raise ValueError(f"policy.in_features must be {N_FEATURES} (policy.N_FEATURES, the features the flown "
+                             f"loop computes), got {n_in!r}")
+        if not (_int(hidden) and 1 <= hidden <= MAX_HIDDEN):
+            raise ValueError(f"policy.hidden must be an integer in [1, {MAX_HIDDEN}], got {hidden!r}")
         sd = p["state_dict"]
         if not isinstance(sd, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
                                                for k, v in sd.items()):
             raise ValueError("policy.state_dict must map names to tensors")
-        policy = GainPolicy(p["in_features"], bounds, p["hidden"])
+        # every tensor against the declared sizes before any module is built (a declared size
+        # alone must not cost memory)
+        missing, unknown = sorted(set(_POLICY_SHAPES) - set(sd)), sorted(set(sd) - set(_POLICY_SHAPES))
+        if missing or unknown:
+            raise ValueError(f"policy.state_dict must hold exactly {sorted(_POLICY_SHAPES)}; missing {missing}, "
+                             f"unknown {unknown}"[:300])
+        for k, shape in _POLICY_SHAPES.items():
+            want = shape(n_in, hidden)
+            if not sd[k].is_floating_point() or tuple(sd[k].shape) != want:
+                raise ValueError(f"policy.state_dict[{k!r}] must be a float tensor of shape {want} for "
+                                 f"in_features={n_in}, hidden={hidden}, got {str(sd[k].dtype)[6:]} "
+                                 f"{tuple(sd[k].shape)}")
+        # built at the bounds' centre (its weights are the file's next): the default gains need not
+        # lie inside a policy's bounds (PX4's k_Ω range excludes them)
+        policy = GainPolicy(n_in, bounds, hidden, init_gains=tuple(0.5 * (a + b) for a, b in zip(bounds.lo, bounds.hi)))
         try:
             policy.load_state_dict(sd, strict=True)
         except RuntimeError as e:
@@ -312,6 +454,7 @@ def from_dict(d) -> Artefact:
         policy = policy.double().eval()
     if (gains is None) == (policy is None):
         raise ValueError("exactly one of gains and policy must be given")
+    check_mode(d["mode"], policy is not None, 0 if gains is None else gains.shape[0])
     if not isinstance(d["loop"], dict):
         raise ValueError(f"loop must be a dict, got {type(d['loop']).__name__}")
     if not isinstance(d["config"], dict):
@@ -326,7 +469,7 @@ def load_artefact(path: str, label: str = "artefact") -> Artefact:
     """Read and validate an artefact written by :meth:`Artefact.save`. Every problem
     (missing, unreadable, not plain data, a foreign or older format, a bad value) raises
     a one-line ``ValueError`` starting with ``label`` and naming the file and the field."""
-    d = safe_load(path, label)
+    d = safe_load(path, label, max_bytes=MAX_FILE_BYTES)
     try:
         art = from_dict(d)
     except ValueError as e:

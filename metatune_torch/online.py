@@ -13,6 +13,14 @@ and controller are built from the artefact's ``loop`` settings (controller limit
 feed-forward, the observer's motor-lag model, the policy's rate limit:
 ``closed_loop.flight_modules``), so they are the modules the artefact was trained with.
 
+Divergence: a vehicle whose estimate ``x̂`` or command ``u`` stops being finite (an observer
+that blew up, a plant far outside the model) is *diverged* (``diverged``, (B,) bool, sticky):
+from that tick on its command is NaN, which every backend reports as a ``crash`` (the sim's
+non-finite-command check, the PX4 bridge's ``Diverged``), and the other vehicles fly on. No
+engine raises on it: the one-vehicle float path, where a huge finite rate overflows
+``(h Ω)²`` to inf and ``math.sin(inf)`` is a "math domain error", stops computing that
+vehicle instead.
+
 ``engine``: ``"torch"`` steps those modules; ``"numpy"`` evaluates the same maps in float64
 numpy (``online_fast.FastLoop``: equal to round-off, ~10x cheaper per tick at B = 1, where
 torch's per-op dispatch is nearly the whole cost); ``"auto"`` (default) takes numpy where it
@@ -22,8 +30,10 @@ the policy is the torch module.
 """
 from __future__ import annotations
 
+import math
 from typing import Optional
 
+import numpy as np
 import torch
 
 from . import layout as L
@@ -68,6 +78,8 @@ class OnlineController:
 
     def reset(self, xh0: Optional[torch.Tensor] = None):
         self.k, self.xh, self.u, self.gains = 0, xh0, None, None
+        self.diverged = torch.zeros(self.B, dtype=torch.bool)  # (B,) CPU: estimate or command went non-finite
+        self._diverged1 = False  # diverged[0] as a Python bool, for the one-vehicle float path
         self._skip_observe = False
         self.desired = None  # numpy engine: R_d of the last step (GeometricController.desired;
         #                      (B,3,3) array, or a row-major 9-list for one vehicle)
@@ -118,9 +130,17 @@ class OnlineController:
             self.xh = self.observer.step(self.xh, self.u, y, self.gains[:, L.G_PSI])
         self._skip_observe = False
         self.gains = self._gains(y, r, task_k)
-        self.u = self.controller.step(self.xh, r, self.gains[:, L.G_THETA])
+        u = self.controller.step(self.xh, r, self.gains[:, L.G_THETA])
+        self.u = self._guard(torch.isfinite(self.xh).all(-1) & torch.isfinite(u).all(-1), u)
         self.k += 1
         return self.u
+
+    def _guard(self, finite, u):
+        """Mark the vehicles whose row of ``finite`` (B,) is False as diverged; NaN their command."""
+        self.diverged |= ~torch.as_tensor(finite).cpu()
+        if bool(self.diverged.any()):
+            u = u.masked_fill(self.diverged.to(u.device)[:, None], float("nan"))
+        return u
 
     def _step_fast(self, y, r, task_k):
         """:meth:`step` with ``online_fast.FastLoop`` in place of the torch modules (plain
@@ -135,15 +155,17 @@ class OnlineController:
             y = torch.from_numpy(y_np)
         else:
             y_np = as_array(y)
-        if self.xh is None:
-            self.xh = self.initial_estimate(y, r[:, L.R_V], r[:, L.R_A])
-        elif self.u is not None and not self._skip_observe:
-            self.xh = torch.from_numpy(fast.observe(as_array(self.xh), as_array(self.u), y_np,
-                                                    as_array(self.gains[:, L.G_PSI])))
-        self._skip_observe = False
-        self.gains = self._gains(y, r, task_k)
-        u, self.desired = fast.control(as_array(self.xh), as_array(r), as_array(self.gains[:, L.G_THETA]))
-        self.u = torch.from_numpy(u)
+        with np.errstate(all="ignore"):  # a diverged vehicle's inf/NaN is caught below, not warned about
+            if self.xh is None:
+                self.xh = self.initial_estimate(y, r[:, L.R_V], r[:, L.R_A])
+            elif self.u is not None and not self._skip_observe:
+                self.xh = torch.from_numpy(fast.observe(as_array(self.xh), as_array(self.u), y_np,
+                                                        as_array(self.gains[:, L.G_PSI])))
+            self._skip_observe = False
+            self.gains = self._gains(y, r, task_k)
+            u, self.desired = fast.control(as_array(self.xh), as_array(r), as_array(self.gains[:, L.G_THETA]))
+            finite = np.isfinite(as_array(self.xh)).all(-1) & np.isfinite(u).all(-1)
+        self.u = self._guard(torch.from_numpy(finite), torch.from_numpy(u))
         self.k += 1
         return self.u
 
@@ -157,6 +179,26 @@ class OnlineController:
         return v
 
     def _step_one(self, y, r, task_k):
+        if self._diverged1:  # nothing of a diverged estimate is worth computing
+            self.k += 1
+            return self.u
+        try:
+            return self._step_one_float(y, r, task_k)
+        except (ArithmeticError, ValueError) as e:
+            # overflow (float ** raises) or math.sin/cos/sqrt of an inf that a diverging
+            # estimate reached; any other ValueError is a bug and keeps its traceback
+            if isinstance(e, ValueError) and str(e) != "math domain error":
+                raise
+            return self._diverge_one()
+
+    def _diverge_one(self):
+        self.diverged[0] = self._diverged1 = True
+        self.u = torch.full((1, 4), float("nan"), dtype=torch.float64)
+        self._lists["u"] = (self.u, [float("nan")] * 4)
+        self.k += 1
+        return self.u
+
+    def _step_one_float(self, y, r, task_k):
         fast = self.fast
         if y is None:
             if self.xh is None:
@@ -174,7 +216,10 @@ class OnlineController:
             self._lists["xh"] = (self.xh, xh1)
         self._skip_observe = False
         self.gains = self._gains(y, r, task_k)
-        u1, Rd = fast.control1(self._as_list("xh", self.xh), r[0].tolist(), self._as_list("gains", self.gains)[:12])
+        xh1 = self._as_list("xh", self.xh)
+        u1, Rd = fast.control1(xh1, r[0].tolist(), self._as_list("gains", self.gains)[:12])
+        if not math.isfinite(sum(xh1) + sum(u1)):  # inf − inf and NaN are NaN; a sum past 1e308 is inf
+            return self._diverge_one()
         self.u = torch.tensor([u1], dtype=torch.float64)
         self._lists["u"] = (self.u, u1)
         self.desired = Rd

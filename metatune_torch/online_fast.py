@@ -192,7 +192,7 @@ def _observe1(self, xh, u, y, psi):
         fal2.append(ei * base ** x2)
     R_n = _mm1(R, _exp1(dt * (W0 - b4 * eR[0]), dt * (W1 - b4 * eR[1]), dt * (W2 - b4 * eR[2])))
     J0, J1, J2 = self.J1
-    g, cv, cW = self.ge3[2], self.c_v, self.c_W
+    g, cv, cW = self.g1, self.c_v, self.c_W
     JW0, JW1, JW2 = J0 * W0, J1 * W1, J2 * W2
     c0, c1, c2 = W1 * JW2 - W2 * JW1, W2 * JW0 - W0 * JW2, W0 * JW1 - W1 * JW0
     return [p0 + dt * (v0 - b1 * ep[0]), p1 + dt * (v1 - b1 * ep[1]), p2 + dt * (v2 - b1 * ep[2]),
@@ -219,7 +219,7 @@ def _control1(self, xh, r, th):
     """``control`` for one vehicle on flat lists (28, 25, 12) -> (u 4-list, R_d 9-list)."""
     m = self.cm
     J0, J1, J2 = self.cJ1
-    g = self.cge3[2]
+    g = self.cg1
     F = [th[i] * (xh[i] - r[i]) + th[3 + i] * (xh[3 + i] - r[3 + i]) + m * ((g if i == 2 else 0.0) - r[6 + i])
          + xh[6 + i] for i in range(3)]
     if self.limits:
@@ -288,7 +288,9 @@ class FastLoop:
         if self.limits:
             self.f_min, self.f_max, self.tan_tilt = c.f_min, c.f_max, c.tan_tilt
             self.tau_z_max, self.cc_v = c.tau_z_max, c.c_v
-        # the same constants as Python floats for the one-vehicle path
+        # the same constants as Python floats for the one-vehicle path (no numpy scalar in it: a
+        # diverging vehicle then overflows to inf or raises, never warns; OnlineController catches it)
+        self.g1, self.cg1 = float(o.g), float(c.g)
         self.A_rows = [tuple(row) for row in self.A.tolist()]
         self.J1, self.cJ1, self.delta1 = tuple(self.J.tolist()), tuple(self.cJ.tolist()), tuple(self.delta.tolist())
 

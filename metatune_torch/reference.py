@@ -46,15 +46,24 @@ def flat_reference(traj: TrajectorySamples, gravity: float = 9.81) -> torch.Tens
     return torch.cat((traj.pos, traj.vel, acc, y0[..., None], W, dW, R.reshape(B, N, 9)), dim=-1)
 
 
+def flatness_force(a: torch.Tensor, mass: float, gravity: float = 9.81, v: torch.Tensor = None,
+                   drag: float = 0.0) -> torch.Tensor:
+    """Thrust vector ``f R e3 = m (g e3 − a) − c_v v`` (N, world NED, shape (..., 3)) that holds
+    the acceleration ``a`` (..., 3, m/s²) at velocity ``v`` (m/s) against a linear drag
+    ``c_v = drag`` (N/(m/s); none by default). The rotors push along ``−R e3``, so the
+    vehicle's tilt is the angle between this vector and ``e3``."""
+    F = mass * (a.new_tensor((0.0, 0.0, gravity)) - a)
+    if v is not None and drag:
+        F = F - drag * v
+    return F
+
+
 def flatness_thrust(a: torch.Tensor, mass: float, gravity: float = 9.81, v: torch.Tensor = None,
                     drag: float = 0.0) -> torch.Tensor:
     """Collective thrust ``|m (g e3 − a) − c_v v|`` (N, shape (..., 1)) that holds the world-NED
     acceleration ``a`` (..., 3) at velocity ``v`` (m/s) against a linear drag ``c_v = drag``
-    (N/(m/s); none by default): what a reference asks of the rotors."""
-    F = mass * (a.new_tensor((0.0, 0.0, gravity)) - a)
-    if v is not None and drag:
-        F = F - drag * v
-    return F.norm(dim=-1, keepdim=True)
+    (N/(m/s); none by default): what a reference asks of the rotors (:func:`flatness_force`)."""
+    return flatness_force(a, mass, gravity, v, drag).norm(dim=-1, keepdim=True)
 
 
 def initial_estimate(p, v, R, W, a, mass: float, gravity: float = 9.81) -> torch.Tensor:

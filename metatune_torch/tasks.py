@@ -5,6 +5,12 @@ A :class:`TaskBatch` holds everything the closed loop needs for B tasks of N ste
 reads (``task_features``) and what a report needs (kind, speed, wind, seed). A
 :class:`TaskDistribution` is plain data (from config) and samples batches from a seed.
 
+Every closed curve is flown at the smallest size >= its nominal one that the vehicle can
+fly (``make_tasks(flyable=...)``, ``trajectories.reach``: peak thrust <= 0.9 · 4 T_max and
+tilt <= 55° with the vehicle's drag, by differential flatness): the evaluation grid builds its
+tasks here, so every backend flies the same, flyable references. The training distribution
+keeps its nominal sizes unless ``TaskDistribution.flyable`` says otherwise (see there).
+
 ``task_features`` (B, N, 15) is, at each step, the local degree-4 Taylor expansion of the
 reference position in physical time, ``[p, v, a/2, j/6, s/24]`` (world NED, SI): for a
 minimum-snap reference these are the active segment's polynomial coefficients
@@ -21,6 +27,7 @@ import torch
 from .disturbances import WindProfile, sample_disturbance
 from .reference import flat_reference, initial_states
 from .trajectories import TRAJECTORY_KINDS, TrajectorySamples, sample_min_snap, sample_trajectory
+from .trajectories.reach import ReachLimits, flyable_sizes
 from .vehicles import SIH_QUADX, VehicleParams
 
 KINDS = tuple(TRAJECTORY_KINDS) + ("min_snap",)
@@ -29,6 +36,9 @@ KINDS = tuple(TRAJECTORY_KINDS) + ("min_snap",)
 # and 24 rad/s of body rate, past the SIH quad-X with its motor lag; 1.5× keeps the task
 # distribution's 4 m/s within what the vehicle can fly.
 SIZE_SCALE = {"double_eight": 1.5}
+
+# make_tasks' default: references within the rotors' reach (trajectories.reach)
+FLYABLE = ReachLimits(thrust_fraction=0.9, tilt_max_deg=55.0)
 
 
 @dataclass(frozen=True)
@@ -143,6 +153,7 @@ class TaskBatch:
     wind: tuple                  # WindProfile per task
     seed: int
     dt: float
+    sizes: Optional[torch.Tensor] = None  # (B,) m, curve size flown (min_snap: its waypoint box scale)
 
     @property
     def batch(self) -> int:
@@ -159,7 +170,8 @@ class TaskBatch:
     def to(self, dtype=None, device=None) -> "TaskBatch":
         mv = lambda t: t.to(dtype=dtype if t.is_floating_point() else None, device=device)  # noqa: E731
         return replace(self, ref=mv(self.ref), dist=mv(self.dist), noise=mv(self.noise), x0=mv(self.x0),
-                       xh0=mv(self.xh0), task_features=mv(self.task_features), speeds=mv(self.speeds))
+                       xh0=mv(self.xh0), task_features=mv(self.task_features), speeds=mv(self.speeds),
+                       sizes=None if self.sizes is None else mv(self.sizes))
 
     def split(self, index) -> "TaskBatch":
         """The sub-batch of tasks ``index`` (a slice or a sequence of task numbers)."""
@@ -167,7 +179,8 @@ class TaskBatch:
         t = torch.as_tensor(idx, dtype=torch.long, device=self.ref.device)
         return replace(self, ref=self.ref[t], dist=self.dist[t], noise=self.noise[t], x0=self.x0[t],
                        xh0=self.xh0[t], task_features=self.task_features[t], kinds=tuple(self.kinds[i] for i in idx),
-                       speeds=self.speeds[t.cpu()], wind=tuple(self.wind[i] for i in idx))
+                       speeds=self.speeds[t.cpu()], wind=tuple(self.wind[i] for i in idx),
+                       sizes=None if self.sizes is None else self.sizes[t.to(self.sizes.device)])
 
 
 def taylor_features(traj: TrajectorySamples) -> torch.Tensor:
@@ -184,11 +197,18 @@ def _cat_samples(parts: Sequence[TrajectorySamples]) -> TrajectorySamples:
 def make_tasks(kinds: Sequence[str], speeds, winds: Sequence[WindProfile], n_steps: int, dt: float = 0.005,
                noise: SensorNoise = SensorNoise(), seed: int = 0, dtype=torch.float64, device=None,
                min_snap_waypoints: int = 5, size: float = 2.0, altitude: float = 2.0,
-               vehicle: VehicleParams = SIH_QUADX, randomise: "DomainRandomisation" = None) -> TaskBatch:
+               vehicle: VehicleParams = SIH_QUADX, randomise: "DomainRandomisation" = None,
+               flyable: Optional[ReachLimits] = FLYABLE) -> TaskBatch:
     """Build the tasks ``kinds[i]`` at ``speeds[i]`` (m/s) in wind ``winds[i]``, deterministically
     from ``seed``. The training plant of each task is ``vehicle`` with parameters drawn by
     ``randomise`` (None: the vehicle itself, one step of latency); the flight starts on the
-    reference with the motors delivering its thrust."""
+    reference with the motors delivering its thrust.
+
+    A closed curve's nominal size is ``size · SIZE_SCALE[kind]`` (m); with ``flyable`` (default
+    :data:`FLYABLE`) it grows, shape and mean speed kept, to the smallest size whose reference
+    asks at most ``flyable`` of the nominal ``vehicle`` (``reach.flyable_sizes``; a speed that
+    no size makes flyable is a ``ValueError``); None: the nominal size. ``min_snap`` keeps
+    ``size``. The sizes flown are ``TaskBatch.sizes``."""
     B = len(kinds)
     speeds = torch.as_tensor(speeds, dtype=torch.float64).reshape(-1)
     if speeds.numel() == 1:
@@ -200,16 +220,21 @@ def make_tasks(kinds: Sequence[str], speeds, winds: Sequence[WindProfile], n_ste
             raise ValueError(f"task.kind must be one of {list(KINDS)}, got {k!r}")
     if not bool(torch.isfinite(speeds).all()) or bool((speeds < 0).any()):
         raise ValueError(f"task.speed must be finite and >= 0 m/s, got {speeds.tolist()}")
+    if flyable is not None and not isinstance(flyable, ReachLimits):
+        raise ValueError(f"task.flyable must be a ReachLimits or None, got {type(flyable).__name__}")
     gen = torch.Generator().manual_seed(int(seed))
-    parts, order = [], []
+    parts, order, sizes = [], [], torch.full((B,), float(size), dtype=torch.float64)
     for kind in dict.fromkeys(kinds):
         idx = [i for i, k in enumerate(kinds) if k == kind]
         order += idx
         if kind == "min_snap":
             parts.append(_random_min_snap(speeds[idx], n_steps, dt, gen, min_snap_waypoints, size, altitude))
         else:
-            parts.append(sample_trajectory(kind, speeds[idx], dt, n_steps, size=size * SIZE_SCALE.get(kind, 1.0),
-                                           altitude=altitude))
+            nominal = size * SIZE_SCALE.get(kind, 1.0)
+            s = torch.full((len(idx),), float(nominal), dtype=torch.float64) if flyable is None else \
+                flyable_sizes(kind, speeds[idx], vehicle, nominal, flyable)
+            sizes[idx] = s
+            parts.append(sample_trajectory(kind, speeds[idx], dt, n_steps, size=s, altitude=altitude))
     inv = torch.argsort(torch.as_tensor(order))
     traj = _cat_samples(parts)
     traj = TrajectorySamples(*(getattr(traj, n)[inv] for n in ("pos", "vel", "acc", "jerk", "snap", "yaw",
@@ -223,7 +248,7 @@ def make_tasks(kinds: Sequence[str], speeds, winds: Sequence[WindProfile], n_ste
     mv = lambda t: t.to(dtype=dtype, device=device)  # noqa: E731
     return TaskBatch(ref=mv(ref), dist=mv(dist), noise=mv(n), x0=mv(x0), xh0=mv(xh0),
                      task_features=mv(taylor_features(traj)), kinds=tuple(kinds), speeds=speeds.to(device=device),
-                     wind=tuple(winds), seed=int(seed), dt=dt)
+                     wind=tuple(winds), seed=int(seed), dt=dt, sizes=sizes.to(device=device))
 
 
 def _random_min_snap(speeds, n_steps, dt, gen, M, size, altitude) -> TrajectorySamples:
@@ -245,7 +270,13 @@ class TaskDistribution:
     """p(T): kinds drawn uniformly, speed uniform in ``speed`` (m/s), wind with a constant
     force uniform in ``[0, force]`` N (random horizontal direction), constant body torque
     uniform in ``[0, torque]`` N·m, and ``gusts`` 1−cos gusts of up to ``gust_force`` N /
-    ``gust_torque`` N·m. ``duration`` s of flight at control period ``dt`` s."""
+    ``gust_torque`` N·m. ``duration`` s of flight at control period ``dt`` s.
+
+    ``flyable`` (a ``ReachLimits`` or its fields as a mapping; default None) grows each curve to
+    what the nominal vehicle can fly, as the evaluation grid does; None keeps the nominal sizes:
+    a task's plant is randomised around the vehicle (mass, T_max, drag), so the nominal
+    vehicle's reach is no guarantee per task anyway, and the results measured so far were
+    trained on the nominal sizes."""
 
     kinds: tuple = ("circle_2d", "circle_3d", "figure8", "double_eight", "min_snap")
     speed: tuple = (2.0, 4.0)
@@ -258,6 +289,7 @@ class TaskDistribution:
     dt: float = 0.005
     noise: SensorNoise = field(default_factory=SensorNoise)
     randomise: Optional[DomainRandomisation] = field(default_factory=DomainRandomisation)
+    flyable: Optional[ReachLimits] = None
 
     def __post_init__(self):
         object.__setattr__(self, "kinds", tuple(self.kinds))
@@ -279,6 +311,11 @@ class TaskDistribution:
             object.__setattr__(self, "noise", SensorNoise(**self.noise))
         if isinstance(self.randomise, dict):
             object.__setattr__(self, "randomise", DomainRandomisation(**self.randomise))
+        if self.flyable is not None and not isinstance(self.flyable, ReachLimits):
+            try:
+                object.__setattr__(self, "flyable", ReachLimits(**dict(self.flyable)))
+            except TypeError as e:
+                raise ValueError(f"task.flyable: {e}") from None
 
     @property
     def n_steps(self) -> int:
@@ -296,4 +333,5 @@ class TaskDistribution:
         winds = [WindProfile(force=float(self.force * a), torque=float(self.torque * b), gust_count=self.gusts,
                              gust_force=self.gust_force, gust_torque=self.gust_torque) for a, b in u.tolist()]
         return make_tasks(kinds, speeds, winds, self.n_steps, self.dt, self.noise, seed=seed * 7919 + 1,
-                          dtype=dtype, device=device, vehicle=vehicle, randomise=self.randomise)
+                          dtype=dtype, device=device, vehicle=vehicle, randomise=self.randomise,
+                          flyable=self.flyable)

@@ -55,7 +55,8 @@ class FlightEnvironment:
 
 
 def prepare(link, params, cfg, tasks, truth: bool, seed: int = 0) -> FlightEnvironment:
-    """Start the mocap source (if asked) and make the wind stream; the caller sets
+    """Start the mocap source (if asked) and make the wind stream (``seed``: the flight's index on
+    this backend, seeding the mocap noise and its frame-reset counter); the caller sets
     ``env.owned`` with its other parameters, then calls :func:`wait_ready`."""
     wind_req = bool(tasks.dist.abs().max() > 0)
     env = FlightEnvironment(cfg.state_source, make_wind_stream(link, params, tasks.dt, wind_req, cfg.wind),
@@ -65,7 +66,8 @@ def prepare(link, params, cfg, tasks, truth: bool, seed: int = 0) -> FlightEnvir
             from metatune_torch.evaluation.backend import BackendError
             raise BackendError("px4: backend.state_source=mocap feeds SIH's ground truth to EKF2, but this vehicle "
                                "sends no HIL_STATE_QUATERNION (not SIH?)")
-        env.mocap = MocapSource(link, cfg.mocap_noise_pos, cfg.mocap_noise_att, seed=seed).start()
+        env.mocap = MocapSource(link, cfg.mocap_noise_pos, cfg.mocap_noise_att, seed=seed,
+                                reset_counter=2 * seed).start()
         env.owned = ekf2_params(cfg.mocap_delay_ms, cfg.mocap_noise_pos, cfg.mocap_noise_att)
     return env
 

@@ -69,7 +69,8 @@ class MocapSource:
     minus the fastest recent delivery of PX4's own estimate (``telemetry.SampleAge``), so an
     age is the truth's delivery delay beyond the estimate's fastest (a lower bound of 1–2 ms)."""
 
-    def __init__(self, link: MavLink, noise_pos: float = 0.002, noise_att: float = 0.0035, seed: int = 0):
+    def __init__(self, link: MavLink, noise_pos: float = 0.002, noise_att: float = 0.0035, seed: int = 0,
+                 reset_counter: int = 0):
         for name, v, hi in (("noise_pos", noise_pos, 0.1), ("noise_att", noise_att, 0.1)):
             if not 0.0 <= v <= hi:
                 raise ValueError(f"backend.mocap_{name} must lie in [0, {hi}], got {v}")
@@ -80,7 +81,9 @@ class MocapSource:
         self.ages = []            # s, vehicle now − truth sample time, at each send (where known)
         self._last_t = None
         self._on = False
-        self.reset_counter = 0
+        # EKF2 sees a reset only where the counter differs from the last sample it had, also one
+        # of an earlier flight's source: each flight starts from its own (the backend's flight count)
+        self.reset_counter = int(reset_counter) % 256
 
     def start(self) -> "MocapSource":
         if not self._on:

@@ -492,12 +492,16 @@ def cannot_keep_up(cfg: OffboardConfig, dt: float):
 
 
 def truth_at(link: MavLink, cfg: OffboardConfig, now: float, t_tick: float):
-    """SIH's ground truth at the tick (None if none arrived in 0.2 s). PX4 sends
-    HIL_STATE_QUATERNION with ``time_usec = 0``, so it is extrapolated by its arrival on the
-    bridge clock: to the tick's instant when the bridge clock paces, else to ``now``."""
+    """SIH's ground truth at the tick (None if none arrived in 0.2 s). Where PX4 stamps it with
+    its own sample time (the package's SITL patch; v1.16 sends ``time_usec = 0``) and the ticks
+    follow the vehicle's clock, it is extrapolated to the tick's vehicle time exactly, the
+    instant the estimate is taken at; else by its arrival on the bridge clock: to the tick's
+    instant when the bridge clock paces, to ``now`` otherwise."""
     tr = link.truth
     if tr is None or now - tr.t_rx >= 0.2:
         return None
+    if cfg.pace == "vehicle" and tr.t_vehicle > 0:
+        return tr.extrapolated(t_tick, cfg.extrapolate_max, age=t_tick - tr.t_vehicle)
     return tr.extrapolated(t_tick if cfg.pace == "bridge" else now, cfg.extrapolate_max)
 
 

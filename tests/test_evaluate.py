@@ -135,7 +135,7 @@ def test_evaluate_end_to_end(tmp_path, capsys):
     _art(mode="adj_fixed").save(str(base))
     g = list(DEFAULT_GAINS)
     g[15:18] = (30.0, 300.0, 1000.0)
-    _art(g, mode="adj_fixed_lag").save(str(pol))
+    _art(g, mode="adj_fixed").save(str(pol))   # a file's mode is one of train.py's (artefact.MODES)
     cfg = _compose([f"baseline={base}", f"policy_artefact={pol}", "grid.kinds=[circle_2d,figure8]", "grid.speeds=[4]",
                     "grid.wind_levels=[1]", "grid.seeds=1", "grid.duration=1.0", "progress=false"])
     ev = load_script('evaluate.py')
@@ -149,7 +149,7 @@ def test_evaluate_end_to_end(tmp_path, capsys):
     assert int(m.group(4)) + int(m.group(5)) <= 4
     float(m.group(2)), float(m.group(3)), float(m.group(8))
     assert len(summary["flights"]) == 2 * 2
-    assert "adj_fixed_lag (gains J=1, pol.pt)" in (out / "table2.md").read_text()
+    assert "adj_fixed (gains J=1, pol.pt)" in (out / "table2.md").read_text()
 
 
 def test_evaluate_bad_values_name_the_field(tmp_path):

@@ -83,6 +83,24 @@ def test_eight_mean_speed_is_v(fn):
         assert abs(float(polygon) / float(v[b]) - 1) < 1e-2
 
 
+@pytest.mark.parametrize("fn", [figure8, double_eight])
+def test_eight_tasks_on_one_curve_are_each_task_alone(fn):
+    # tasks that share one curve share its arc length (reach.curve_reach samples a period this
+    # way); each must be exactly what it is on its own, and a batch of different curves too
+    theta = torch.linspace(0.0, 6.0, 7, dtype=F64)
+    many = fn(3.0, 0.01, 20, size=2.5, phase=theta)
+    for b in range(7):
+        one = fn(3.0, 0.01, 20, size=2.5, phase=float(theta[b]))
+        for name in ("pos", "vel", "acc", "jerk", "snap"):
+            assert torch.equal(getattr(many, name)[b], getattr(one, name)[0]), (b, name)
+    mixed = fn(torch.tensor([3.0, 3.0], dtype=F64), 0.01, 20, size=torch.tensor([2.5, 1.0], dtype=F64))
+    for b, a in enumerate((2.5, 1.0)):
+        torch.testing.assert_close(mixed.acc[b], fn(3.0, 0.01, 20, size=a).acc[0], rtol=1e-15, atol=0)
+    speeds = fn(torch.tensor([1.0, 4.0], dtype=F64), 0.01, 20, size=2.5)    # one curve, two speeds
+    for b, v in enumerate((1.0, 4.0)):
+        assert torch.equal(speeds.acc[b], fn(v, 0.01, 20, size=2.5).acc[0])
+
+
 def test_double_eight_is_not_planar():
     s = double_eight(1.0, 0.01, 2000, height=0.5)
     p = s.pos[0] - s.pos[0].mean(0)

@@ -75,7 +75,8 @@ def test_crafted_artefact_through_evaluate_cli_is_one_line_and_exit_2(tmp_path):
 
 
 def test_round_trip_is_plain_data_and_keeps_every_field(tmp_path):
-    loop = {"motor_lag": True, "limits": {"tilt_max_deg": 45.0, "thrust": [0.5, 20.0]}, "rate_limit": None}
+    loop = {"motor_lag": True, "eso_saturation": True, "limits": {"tilt_max_deg": 45.0, "thrust_max_frac": 0.8},
+            "rate_limit": 0.05}
     bounds = GainBounds.default()
     art = Artefact(mode="adj_adaptive", vehicle=SIH_QUADX, dt=0.005, period_steps=7,
                    gains=torch.tensor(DEFAULT_GAINS).repeat(3, 1), loop=loop, bounds=bounds, config={"seed": 3})
@@ -110,7 +111,7 @@ def _tamper(tmp_path, fn, name="bad.pt"):
     (lambda d: d.__setitem__("dt", 0.0), "dt must be a finite number > 0"),
     (lambda d: d.__setitem__("dt", -0.005), "dt must be a finite number > 0"),
     (lambda d: d.__setitem__("gains", torch.zeros(2, 17)), "gains must have shape"),
-    (lambda d: d.__setitem__("period_steps", 0), "period_steps must be an integer >= 1"),
+    (lambda d: d.__setitem__("period_steps", 0), "period_steps must be an integer in [1, 10000]"),
     (lambda d: d["vehicle"].__setitem__("mass", -1.0), "vehicle.mass"),
     (lambda d: d["vehicle"].__setitem__("wings", 2), "vehicle: unknown field"),
     (lambda d: d["eso"].__setitem__("delta_p", float("inf")), "eso.delta_p must be a finite number"),
@@ -140,12 +141,13 @@ def test_policy_weights_are_checked(tmp_path):
     d = art.to_dict()
     d["policy"]["hidden"] = 0
     torch.save(d, str(tmp_path / "h0.pt"))
-    with pytest.raises(ValueError, match=r"policy\.hidden must be an integer >= 1"):
+    with pytest.raises(ValueError, match=r"policy\.hidden must be an integer in \[1, 4096\], got 0"):
         load_artefact(str(tmp_path / "h0.pt"), label="policy")
     d = art.to_dict()
     d["policy"]["hidden"] = 5  # does not fit the stored weights
     torch.save(d, str(tmp_path / "h5.pt"))
-    with pytest.raises(ValueError, match=r"policy\.state_dict does not fit"):
+    with pytest.raises(ValueError, match=r"policy\.state_dict\['net\.0\.weight'\] must be a float tensor of "
+                                         r"shape \(5, 62\) for in_features=62, hidden=5, got float32 \(4, 62\)"):
         load_artefact(str(tmp_path / "h5.pt"), label="policy")
 
 

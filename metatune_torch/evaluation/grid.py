@@ -33,17 +33,20 @@ every flight it did not fly is ``aborted:not_flown`` and ``GridResult.halted`` s
 """
 from __future__ import annotations
 
+import functools
 import logging
 import math
+import os
 from dataclasses import dataclass, field, replace
 from typing import Dict, List, Optional, Sequence
 
 import torch
 
-from ..artefact import Artefact
+from ..artefact import Artefact, _int, _real
 from .backend import BackendError, is_aborted
 from ..disturbances import WindProfile, sample_disturbance
 from ..tasks import KINDS, SensorNoise, TaskBatch, make_tasks
+from ..vehicles import VehicleParams
 
 log = logging.getLogger(__name__)
 
@@ -59,10 +62,25 @@ GRID_KINDS = ("circle_2d", "circle_3d", "figure8")
 METHODS = ("baseline", "policy")
 
 
+# Accepted ranges of the grid's values (GridSpec names them in its errors). A speed also has to be
+# one the flown vehicle can fly on every kind of the grid (check_reach, before anything flies).
+MAX_SPEED = 50.0        # m/s (180 km/h): beyond the multirotors this package models; the SIH
+#                         quad-X's own drag limits it to ~15 m/s (check_reach)
+MAX_SEEDS = 1000        # seeds per cell
+MAX_SEED = 2 ** 63 - 1  # torch.Generator.manual_seed takes [0, 2^64); one bound for every backend
+MAX_DURATION = 600.0    # s per flight
+# Peak memory of one Backend.fly batch per flight and control tick: the tasks (reference,
+# disturbance, noise, features and make_tasks' intermediates) dominate, the flight's logs reuse
+# that memory (``python benchmarks/eval_memory.py``: 2.0-2.1 KB measured; 3 KB keeps a margin).
+BYTES_PER_FLIGHT_TICK = 3072
+
+
 @dataclass(frozen=True)
 class GridSpec:
-    """What to fly. speeds m/s (> 0); wind_levels keys of ``WIND_LEVELS``; kinds trajectory
-    kinds (``tasks.KINDS``); seeds (ints, or a count n meaning 0..n−1); duration s per flight."""
+    """What to fly. speeds m/s in (0, MAX_SPEED]; wind_levels keys of ``WIND_LEVELS``; kinds
+    trajectory kinds (``tasks.KINDS``); seeds (distinct ints in [0, MAX_SEED], or a count n in
+    [1, MAX_SEEDS] meaning 0..n−1); duration s per flight in (0, MAX_DURATION]; no value repeated.
+    Every error is one line naming the field (``grid.<field>``) and the accepted range."""
 
     speeds: tuple = (2.0, 3.0, 4.0)
     wind_levels: tuple = (0, 1, 2)
@@ -73,38 +91,43 @@ class GridSpec:
 
     def __post_init__(self):
         set_ = lambda n, v: object.__setattr__(self, n, v)  # noqa: E731
-        set_("speeds", tuple(_seq("grid.speeds", self.speeds)))
-        for s in self.speeds:
-            if isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isfinite(s) or s <= 0:
-                raise ValueError(f"grid.speeds: each speed must be a finite number > 0 m/s, got {s!r}")
-        set_("speeds", tuple(float(s) for s in self.speeds))
-        set_("wind_levels", tuple(_seq("grid.wind_levels", self.wind_levels)))
-        for w in self.wind_levels:
-            if isinstance(w, bool) or w not in WIND_LEVELS:
+        speeds = _seq("grid.speeds", self.speeds, f"speeds in (0, {MAX_SPEED:g}] m/s")
+        for s in speeds:
+            if not (_real(s) and math.isfinite(s) and 0 < s <= MAX_SPEED):
+                raise ValueError(f"grid.speeds: each speed must lie in (0, {MAX_SPEED:g}] m/s (mean speed of the "
+                                 f"reference; no multirotor modelled here flies faster), got {s!r}")
+        set_("speeds", _distinct("grid.speeds", [float(s) for s in speeds]))
+        levels = _seq("grid.wind_levels", self.wind_levels, f"levels from {sorted(WIND_LEVELS)}")
+        for w in levels:
+            if not (_real(w) and w in WIND_LEVELS):
                 raise ValueError(f"grid.wind_levels: each level must be one of {sorted(WIND_LEVELS)}, got {w!r}")
-        set_("wind_levels", tuple(int(w) for w in self.wind_levels))
-        set_("kinds", tuple(_seq("grid.kinds", self.kinds)))
-        for k in self.kinds:
-            if k not in KINDS:
+        set_("wind_levels", _distinct("grid.wind_levels", [int(w) for w in levels]))
+        kinds = _seq("grid.kinds", self.kinds, f"kinds from {list(KINDS)}")
+        for k in kinds:
+            if not isinstance(k, str) or k not in KINDS:
                 raise ValueError(f"grid.kinds: each kind must be one of {list(KINDS)}, got {k!r}")
-        seeds = self.seeds
-        if isinstance(seeds, int) and not isinstance(seeds, bool):
-            if seeds < 1:
-                raise ValueError(f"grid.seeds: a count of seeds must be >= 1, got {seeds}")
-            seeds = tuple(range(seeds))
-        seeds = tuple(_seq("grid.seeds", seeds))
+        set_("kinds", _distinct("grid.kinds", kinds))
+        seeds, what = self.seeds, f"a count n in [1, {MAX_SEEDS}] (seeds 0..n-1) or a list of distinct seeds in " \
+                                  f"[0, {MAX_SEED}]"
+        if _int(seeds):
+            if not 1 <= seeds <= MAX_SEEDS:
+                raise ValueError(f"grid.seeds must be {what}, got {seeds}")
+            seeds = list(range(seeds))
+        elif isinstance(seeds, (str, bytes)) or not hasattr(seeds, "__iter__"):
+            raise ValueError(f"grid.seeds must be {what}, got {seeds!r}")
+        seeds = _seq("grid.seeds", seeds, what)
         for s in seeds:
-            if isinstance(s, bool) or not isinstance(s, int) or s < 0:
-                raise ValueError(f"grid.seeds: each seed must be an int >= 0, got {s!r}")
-        if len(set(seeds)) != len(seeds):
-            raise ValueError(f"grid.seeds must not repeat a seed, got {list(seeds)}")
-        set_("seeds", seeds)
+            if not (_int(s) and 0 <= s <= MAX_SEED):
+                raise ValueError(f"grid.seeds: each seed must be an integer in [0, {MAX_SEED}], got {s!r}")
+        if len(seeds) > MAX_SEEDS:
+            raise ValueError(f"grid.seeds must be {what}, got {len(seeds)} seeds")
+        set_("seeds", _distinct("grid.seeds", seeds))
         d = self.duration
-        if isinstance(d, bool) or not isinstance(d, (int, float)) or not math.isfinite(d) or d <= 0:
-            raise ValueError(f"grid.duration must be a finite number > 0 s, got {d!r}")
+        if not (_real(d) and math.isfinite(d) and 0 < d <= MAX_DURATION):
+            raise ValueError(f"grid.duration must lie in (0, {MAX_DURATION:g}] s per flight, got {d!r}")
         c = self.cells_per_batch
-        if isinstance(c, bool) or not isinstance(c, int) or c < 1:
-            raise ValueError(f"grid.cells_per_batch must be an int >= 1, got {c!r}")
+        if not (_int(c) and c >= 1):
+            raise ValueError(f"grid.cells_per_batch must be an integer >= 1, got {c!r}")
 
     @property
     def cells(self) -> List[tuple]:
@@ -112,13 +135,85 @@ class GridSpec:
         return [(s, w, k) for s in self.speeds for w in self.wind_levels for k in self.kinds]
 
 
-def _seq(field_name, v):
-    if isinstance(v, (str, bytes)) or not hasattr(v, "__iter__"):
-        raise ValueError(f"{field_name} must be a list, got {v!r}")
+def _seq(field_name, v, what):
+    if isinstance(v, (str, bytes, dict)) or not hasattr(v, "__iter__"):
+        raise ValueError(f"{field_name} must be a list of {what}, got {v!r}")
     v = list(v)
     if not v:
-        raise ValueError(f"{field_name} must not be empty")
+        raise ValueError(f"{field_name} must not be empty (a list of {what})")
     return v
+
+
+def _distinct(field_name, values) -> tuple:
+    seen = set()
+    for v in values:
+        if v in seen:
+            raise ValueError(f"{field_name} must not repeat a value, got {v!r} twice in {list(values)}")
+        seen.add(v)
+    return tuple(values)
+
+
+def batch_bytes(spec: GridSpec, dt: float) -> tuple:
+    """``(flights, ticks, bytes)`` of the largest ``Backend.fly`` batch of ``spec`` at control
+    period ``dt`` s: peak memory estimate ``flights · ticks · BYTES_PER_FLIGHT_TICK``."""
+    flights = min(spec.cells_per_batch, len(spec.cells)) * len(spec.seeds)
+    ticks = max(1, int(round(spec.duration / dt)))
+    return flights, ticks, flights * ticks * BYTES_PER_FLIGHT_TICK
+
+
+def memory_budget() -> int:
+    """Bytes a batch may take: half of this machine's physical memory (8 GiB where unknown)."""
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2
+    except (ValueError, OSError, AttributeError):
+        return 8 << 30
+
+
+def check_size(spec: GridSpec, dt: float, budget: Optional[int] = None):
+    """Refuse (``ValueError`` naming the grid fields) a grid whose batch would not fit in
+    ``budget`` bytes (default :func:`memory_budget`), before anything is allocated."""
+    budget = memory_budget() if budget is None else budget
+    flights, ticks, need = batch_bytes(spec, dt)
+    if need > budget:
+        gib = lambda b: f"{b / 2 ** 30:.3g} GiB"  # noqa: E731
+        raise ValueError(f"grid: one batch of {flights} flights x {ticks} ticks ({spec.duration:g} s at dt {dt:g} s) "
+                         f"needs about {gib(need)}, more than the {gib(budget)} allowed (half of this machine's "
+                         f"memory); lower grid.cells_per_batch (now {spec.cells_per_batch}), grid.seeds or "
+                         "grid.duration")
+
+
+def check_reach(spec: GridSpec, dt: float, vehicle: Optional[VehicleParams] = None):
+    """Refuse (``ValueError`` naming ``grid.speeds`` and the accepted range) a speed at which the
+    grid cannot build a kind's reference for ``vehicle``: ``tasks.make_tasks`` refuses a closed
+    curve that no size makes flyable (the vehicle's drag alone is beyond its thrust or tilt), and
+    that is said here, before anything flies, rather than part way through the grid. What is
+    buildable is make_tasks' to say (this asks it, at the grid's fastest speed per kind: the
+    demand at any size grows with the speed); the range is the fastest buildable speed, found by
+    bisection to 0.05 m/s only when a speed is refused."""
+    fastest = max(spec.speeds)
+    for kind in spec.kinds:
+        why = _unbuildable(kind, fastest, dt, vehicle)
+        if why is None:
+            continue
+        lo, hi = 0.0, fastest   # 0 m/s (hover) always builds
+        while hi - lo > 0.05:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (lo, mid) if _unbuildable(kind, mid, dt, vehicle) else (mid, hi)
+        name = vehicle.name if vehicle is not None else "the default vehicle"
+        top = math.floor(lo / 0.05 + 1e-9) * 0.05   # on the buildable side
+        raise ValueError(f"grid.speeds: each speed must lie in (0, {top:.2f}] m/s for a {kind} on vehicle {name}, "
+                         f"got {fastest:g} ({why})")
+
+
+@functools.lru_cache(maxsize=256)
+def _unbuildable(kind: str, speed: float, dt: float, vehicle: Optional[VehicleParams]) -> Optional[str]:
+    """Why ``make_tasks`` refuses ``kind`` at ``speed`` m/s (None: it builds). Cached: prepare()
+    and run_grid() both ask, and a task's reference can take a second to size."""
+    try:
+        cell_tasks([(speed, 0, kind)], [0], 2, dt, SensorNoise(0.0, 0.0, 0.0), vehicle=vehicle)
+    except ValueError as e:
+        return str(e)
+    return None
 
 
 @dataclass
@@ -173,14 +268,17 @@ class GridResult:
 
 
 def cell_tasks(cells: Sequence[tuple], seeds: Sequence[int], n_steps: int, dt: float,
-               noise: SensorNoise = SensorNoise(), dtype=torch.float64) -> TaskBatch:
+               noise: SensorNoise = SensorNoise(), dtype=torch.float64,
+               vehicle: Optional[VehicleParams] = None) -> TaskBatch:
     """Tasks for ``cells × seeds`` (row ``i·S + j`` = cell i, seed j). The references come
-    from ``make_tasks``; the disturbance and the sensor noise of (wind level, seed) are
-    drawn from ``torch.Generator().manual_seed(seed)``, so they do not depend on the kind,
-    the speed or on which other cells are in the grid."""
+    from ``make_tasks`` (for ``vehicle``, the airframe flown; None: make_tasks' default); the
+    disturbance and the sensor noise of (wind level, seed) are drawn from
+    ``torch.Generator().manual_seed(seed)``, so they do not depend on the kind, the speed or on
+    which other cells are in the grid."""
     rows = [(c, s) for c in cells for s in seeds]
+    kw = {} if vehicle is None else {"vehicle": vehicle}
     tasks = make_tasks([c[2] for c, _ in rows], [c[0] for c, _ in rows], [WindProfile()] * len(rows),
-                       n_steps, dt, SensorNoise(0.0, 0.0, 0.0), seed=0, dtype=dtype)
+                       n_steps, dt, SensorNoise(0.0, 0.0, 0.0), seed=0, dtype=dtype, **kw)
     draws = {}
     for level in dict.fromkeys(c[1] for c in cells):
         for s in seeds:
@@ -211,17 +309,32 @@ def _check_artefacts(artefacts: Dict[str, Artefact]) -> float:
     return dt
 
 
-def run_grid(backend, artefacts: Dict[str, Artefact], spec: GridSpec, noise: SensorNoise = SensorNoise(),
-             labels: Optional[Dict[str, str]] = None, progress: bool = True) -> GridResult:
-    """Fly every cell × seed with each artefact (``{"baseline": a, "policy": b}``).
+def check_grid(artefacts: Dict[str, Artefact], spec: GridSpec, vehicle: Optional[VehicleParams] = None) -> float:
+    """Everything :func:`run_grid` checks before it flies (``ValueError`` naming the field): the
+    artefacts (labelled by their method) and their common control period, the grid's batch size
+    against memory (:func:`check_size`) and its speeds against what ``vehicle`` can fly
+    (:func:`check_reach`). Returns the control period, s."""
+    dt = _check_artefacts(artefacts)
+    check_size(spec, dt)
+    check_reach(spec, dt, vehicle)
+    return dt
 
-    Every artefact is validated first (``Artefact.validate``, errors name the method).
+
+def run_grid(backend, artefacts: Dict[str, Artefact], spec: GridSpec, noise: SensorNoise = SensorNoise(),
+             labels: Optional[Dict[str, str]] = None, progress: bool = True,
+             vehicle: Optional[VehicleParams] = None) -> GridResult:
+    """Fly every cell × seed with each artefact (``{"baseline": a, "policy": b}``); the
+    references are built for ``vehicle`` (the airframe the backend flies; None: make_tasks' default).
+
+    Everything is checked first (:func:`check_grid`, errors name the method or the grid field).
+    A flight that diverges is the backend's ``crash`` (``OnlineController`` turns a diverged
+    estimate into a non-finite command, never an exception), and the grid flies on.
     A Ctrl-C, a ``FlightLog.halt`` or a :class:`BackendError` after the first flight stop the
     grid: the result holds what was flown and ``halted`` says why (module docstring); a
     ``BackendError`` before any flight is raised."""
     from tqdm import tqdm
 
-    dt = _check_artefacts(artefacts)
+    dt = check_grid(artefacts, spec, vehicle)
     n_steps = max(1, int(round(spec.duration / dt)))
     cells, S = spec.cells, len(spec.seeds)
     trace_cell = (max(spec.speeds), max(spec.wind_levels))
@@ -241,7 +354,7 @@ def run_grid(backend, artefacts: Dict[str, Artefact], spec: GridSpec, noise: Sen
             for method in artefacts:
                 unflown(chunk, method, "aborted:not_flown")
             continue
-        tasks = cell_tasks(chunk, spec.seeds, n_steps, dt, noise)
+        tasks = cell_tasks(chunk, spec.seeds, n_steps, dt, noise, vehicle=vehicle)
         n0 = len(flights)
         for method, art in artefacts.items():
             if halted is not None:

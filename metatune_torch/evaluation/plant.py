@@ -75,8 +75,9 @@ from ..vehicles import SIH_QUADX, VehicleParams
 class PlantParams:
     """Settings of the evaluation plant that are not properties of the airframe.
 
-    physics_dt       s      largest physics substep (default 1 ms = 1 kHz)
-    latency          s      age of the state a measurement reports (>= 0)
+    physics_dt       s      largest physics substep, in [1e-5, 0.05] (default 1 ms = 1 kHz; the
+                            bounds keep a control tick's substeps, allocated at once, few)
+    latency          s      age of the state a measurement reports, in [0, 1]
     motor_tau        s      override of ``vehicle.motor_tau`` (None: the vehicle's); 0 = no lag
     drag             N/(m/s)  override of ``vehicle.drag`` (None: the vehicle's)
     angular_damping  N·m/(rad/s)  override of ``vehicle.angular_damping`` (None: the vehicle's)
@@ -93,7 +94,11 @@ class PlantParams:
 
     def __post_init__(self):
         _check("plant.physics_dt", self.physics_dt, strict=True)
+        if not 1e-5 <= self.physics_dt <= 0.05:
+            raise ValueError(f"plant.physics_dt must lie in [1e-05, 0.05] s, got {self.physics_dt!r}")
         _check("plant.latency", self.latency)
+        if self.latency > 1.0:
+            raise ValueError(f"plant.latency must lie in [0, 1] s, got {self.latency!r}")
         for name in ("motor_tau", "drag", "angular_damping"):
             if getattr(self, name) is not None:
                 _check(f"plant.{name}", getattr(self, name))

@@ -13,9 +13,11 @@ tick. The rotors start at the thrust the reference asks for at ``t = 0``,
 ``m |g e3 − a_d(0)| / 4`` each, as the vehicle starts on the reference with its velocity.
 
 Crashes (``closed_loop.CrashCriteria``: non-finite state, tilt beyond ``max_tilt_deg``,
-position error beyond ``max_pos_error`` m), or a non-finite command, stop that vehicle: it is
-frozen in the plant (held, finite) and commanded hover thrust from then on; the other
-vehicles of the batch fly on unaffected. ``crash_step`` is the first flagged tick.
+position error beyond ``max_pos_error`` m), or a non-finite command (among them every
+command of a controller whose estimate diverged: ``OnlineController.diverged``, in either
+engine), stop that vehicle: it is frozen in the plant (held, finite) and commanded hover thrust
+from then on; the other vehicles of the batch fly on unaffected. ``crash_step`` is the first
+flagged tick.
 
 The log's ``pos``/``att`` are the plant's ground truth at the ticks, ``pos_est`` the ESO's
 ``p̂_k`` (the vehicle's own estimate), ``gains`` the gains in use; ``info`` adds velocity,

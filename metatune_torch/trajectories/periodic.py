@@ -125,7 +125,11 @@ def _eight_terms(a, b, c):
 
 
 def _mean_speed_omega(terms, speed, B, device):
-    # mean speed over a period = L ω / (2π), L the period's arc length
+    # mean speed over a period = L ω / (2π), L the period's arc length; tasks that all follow
+    # one curve (e.g. one curve at many phases, ``reach.curve_reach``) share one arc length
+    amps = torch.stack([A for axis_terms in terms for A, _, _ in axis_terms], dim=-1)
+    if B > 1 and bool((amps == amps[:1]).all()):
+        terms, B = [[(A[:1], k, o) for A, k, o in axis_terms] for axis_terms in terms], 1
     return 2 * math.pi * speed / _arc_length(terms, B, device)
 
 
