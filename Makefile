@@ -1,18 +1,29 @@
 # The two commands a newcomer needs (README):
 #   make train   install into .venv, train a tuned fixed-gain baseline and a MetaTune policy, evaluate both
 #   make test    install into .venv and run the test suite
-# torch is pinned to the CPU build here; GPU users see README "Running on a GPU".
+# torch is the CPU build here; GPU users see README "Running on a GPU".
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 TORCH  ?= torch==2.13.0
+# PyPI's torch for Linux is the CUDA build (with ~20 nvidia-* packages, GBs); PyTorch's CPU
+# index serves torch==2.13.0+cpu, which satisfies the pin and, as a higher version than
+# PyPI's 2.13.0 (a local label sorts after), is what pip picks. It is searched *besides*
+# pip's own configuration (--extra-index-url), so where it cannot be reached pip warns,
+# retries and goes on with what it can reach (a local CPU wheel, a mirror). Only torch
+# itself comes from there (--no-deps); its dependencies come the usual way.
+# TORCH_INDEX= (empty): pip's configuration alone.
+TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
 
 .PHONY: install test train paper clean
 
 $(VENV)/.installed: setup.py
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q --no-deps $(if $(TORCH_INDEX),--extra-index-url $(TORCH_INDEX)) "$(TORCH)"
 	$(PY) -m pip install -q "$(TORCH)"
+	$(PY) -c 'import torch; c = torch.version.cuda; print("torch", torch.__version__, \
+		f"(CUDA {c} build: not the CPU one; see README, Running on a GPU)" if c else "(CPU build)")'
 	$(PY) -m pip install -q -e ".[dev]"
 	touch $@
 

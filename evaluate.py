@@ -25,7 +25,8 @@ unreadable, foreign or invalid artefact file: artefacts are read as plain data o
 crafted one cannot run code; a grid speed the vehicle cannot fly, a grid too large for memory;
 or no vehicle to fly), one log line naming the field or file; 1 the grid stopped early (the
 backend lost its vehicle), or some method flew no flight ``ok`` (every flight of it crashed or
-was aborted: there is nothing to compare), 130 Ctrl-C: these three after writing the report of
+was aborted: there is nothing to compare), or a PX4 parameter the bridge changed is not
+confirmed back (named, with the file that keeps its original), 130 Ctrl-C: these three after writing the report of
 the flights flown (``flights.csv`` status column says which ended how) and with one log line
 saying why. Any other error is a bug and keeps its traceback. The backend's ``close()`` runs on
 every exit (the PX4 bridge restores the parameters it changed).
@@ -200,6 +201,11 @@ def evaluate(cfg: DictConfig, out: str) -> tuple:
     except BackendError as e:  # nothing could be flown (e.g. no autopilot at the URL)
         return 2, str(e)
     print(summary["final_line"], flush=True)
+    left = getattr(prep.backend, "params_left_changed", dict)()
+    if left:   # the vehicle did not confirm some originals back: say which, and where they are kept
+        return 1, (f"parameters not back on the vehicle: {', '.join(f'{k} (original {v:g})' for k, v in sorted(left.items()))}; "
+                   f"the originals are kept in {prep.backend.originals.path}: python -m px4_bridge.restore "
+                   f"{prep.backend.originals.path}")
     if summary.get("halted"):
         n = sum(1 for f in summary["flights"] if f["status"] != "aborted:not_flown")
         return (130 if "operator" in summary["halted"] else 1,

@@ -1,10 +1,11 @@
 """metatune_torch: joint tuning of a quadrotor's geometric controller and ESO by a
 hand-written discrete adjoint through the differentiable closed loop.
 
-torch is deliberately *not* pinned here: the Makefile installs the CPU build
-(torch==2.13.0) first, and a GPU user installs the torch build for their CUDA first
-(see README, "Running on a GPU"); any torch >= 2.3 then satisfies this requirement, so
-pip never pulls a multi-GB CUDA build by accident.
+torch (>= 2.3) is deliberately *not* an install requirement: where none is installed, pip
+would resolve it from PyPI, whose Linux wheel is the CUDA build (~20 nvidia-* packages,
+GBs). The Makefile installs the CPU build (torch==2.13.0+cpu from PyTorch's CPU index)
+first; a GPU user installs the torch build for their CUDA first (README, "Running on a
+GPU"). ``pip install .[torch]`` asks pip for any torch >= 2.3 the usual way.
 """
 from setuptools import find_packages, setup
 
@@ -15,7 +16,6 @@ setup(
     packages=find_packages(include=["metatune_torch", "metatune_torch.*", "px4_bridge", "px4_bridge.*"]),
     python_requires=">=3.10",
     install_requires=[
-        "torch>=2.3",
         "numpy>=1.24",
         "hydra-core>=1.3",
         "tensorboard>=2.14",
@@ -23,5 +23,5 @@ setup(
         "matplotlib>=3.7",
         "tqdm>=4.60",
     ],
-    extras_require={"dev": ["pytest>=7"], "bench": ["jax==0.10.2", "jaxlib==0.10.2"]},
+    extras_require={"dev": ["pytest>=7"], "torch": ["torch>=2.3"], "bench": ["jax==0.10.2", "jaxlib==0.10.2"]},
 )

@@ -14,8 +14,9 @@ same module code) once per dtype and loop configuration, for every batch size:
   products and constant ``mm`` become row arithmetic), a graph of pointwise ops only;
 * **one C++ call per sweep** (issue 15; :mod:`.sweep_kernel`) — :func:`.sweep_kernel.sweep_source`
   writes that graph line by line as C++ on AVX-512 vectors of the batch, inside a loop over
-  the K steps of a sweep (:class:`.sweep_kernel._SweepKernel`: g++ once, cached under
-  inductor's cache dir). Each step reads its state from and writes its results to strided
+  the K steps of a sweep (:class:`.sweep_kernel._SweepKernel`: g++ once, cached in a
+  private per-user directory and loaded only if it matches the digest its build recorded,
+  :mod:`.kernel_cache`). Each step reads its state from and writes its results to strided
   series in place: the rollout's trajectory lives in feature-major ``(N + 1, n, B)``
   buffers allocated once, slot 0 the initial state (:class:`_Rollout`), and the adjoint's
   sweep reads them back per step the same way, ``λ`` carried between steps inside the
@@ -33,7 +34,10 @@ Where the C++ kernel cannot be written — an op it has no form for, a graph the
 does not fit (a user module with an op along the batch), no AVX-512, a CUDA device — the
 engine falls back to inductor graphs of one step each, called from a Python loop: the lane
 graph (``LANE_OPTIONS``) or, where the lane rewrite fails, the batch-first graph
-(``INDUCTOR_OPTIONS``), transposed at the boundary.
+(``INDUCTOR_OPTIONS``), transposed at the boundary. Inductor loads the libraries it caches
+without checking them, so its cache directory is checked first (:func:`_private_inductor_cache`):
+one that another user could write (its default, ``<tmp>/torchinductor_<user>``, planted
+by someone else, say) is not used.
 
 Measured and not taken before (per-step inductor graphs): the batch-first graph on
 feature-major inputs; writing outputs into preallocated buffers in place (``copy_`` into
@@ -50,6 +54,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import gc
+import logging
 import os
 import shutil
 
@@ -58,7 +63,10 @@ from torch.overrides import TorchFunctionMode
 
 from .closed_loop import ClosedLoop, closed_loop_step, closed_loop_step_vjp
 from .compiled_lanes import NotLanes, lanes
+from .kernel_cache import private_dir, unsafe_reason, user_cache_root
 from .sweep_kernel import _SweepKernel
+
+log = logging.getLogger(__name__)
 
 # inductor settings for every graph of this engine on CPU (part of the FX-graph-cache key)
 INDUCTOR_OPTIONS = {
@@ -153,6 +161,25 @@ def _check_available():
                            "set CXX to choose one); use path='eager' instead")
 
 
+def _private_inductor_cache():
+    """Before inductor compiles (and loads what its cache holds): if its cache directory
+    could be written by another user (:func:`.kernel_cache.unsafe_reason`), point it, for
+    the rest of this process, at ``<user cache>/inductor`` (``~/.cache/metatune_torch/inductor``,
+    mode 0700; a private temporary one if that fails too), with a warning naming both."""
+    from torch._inductor.runtime.cache_dir_utils import cache_dir
+
+    current = cache_dir()  # creates it if missing, as inductor itself would
+    why = unsafe_reason(current)
+    if why is None:
+        return
+    safe = private_dir(os.path.join(user_cache_root(), "inductor"))
+    log.warning("inductor's cache %s %s: code cached there is not loaded; TORCHINDUCTOR_CACHE_DIR set to %s "
+                "for this run", current, why, safe)
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = safe
+    from torch._inductor.utils import clear_caches
+    clear_caches()  # what inductor remembered of the old directory
+
+
 @contextlib.contextmanager
 def _no_gc():
     """The cyclic garbage collector paused for one sweep. A sweep keeps thousands of
@@ -209,6 +236,7 @@ class CompiledEngine:
         loop = self.loop
         fm = [_fm(a) for a in args]
         cuda = args[0].device.type == "cuda"
+        _private_inductor_cache()
         try:
             with torch.no_grad():
                 # one eager call first: modules that cache constant tensors on first use

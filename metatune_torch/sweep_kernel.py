@@ -9,11 +9,12 @@ step's input. Each op is written with the rounding of the eager ATen kernel it s
 from the SLEEF functions ATen's vector code calls), so the kernel gives the eager numbers.
 
 :class:`_SweepKernel` builds that source once with g++ (``-O2 -march=native
--ffp-contract=off``) into a shared library cached under inductor's cache dir
-(``metatune_sweeps/``), keyed by the source, compiler, flags, torch version and CPU (model
-and feature flags: ``-march=native`` code must not be reused on another machine sharing the
-cache dir), loads it with ctypes and calls it on tensors' data pointers. B is an argument of
-the code, so one kernel serves every batch size.
+-ffp-contract=off``) into a shared library cached in a private per-user directory
+(:mod:`.kernel_cache`: ``~/.cache/metatune_torch/sweeps`` by default, loaded only if it
+matches the digest its build recorded), keyed by the source, compiler, flags, torch version
+and CPU (model and feature flags: ``-march=native`` code must not be reused on another
+machine sharing the cache dir), loads it with ctypes and calls it on tensors' data
+pointers. B is an argument of the code, so one kernel serves every batch size.
 
 The compiled engine (:mod:`.compiled`) uses it for every sweep on CPU with AVX-512. Where it
 cannot be written — an op it has no form for, a graph the lane rewrite does not fit, a CPU
@@ -30,6 +31,7 @@ import numpy as np
 import torch
 
 from .compiled_lanes import NotLanes
+from .kernel_cache import load_library
 
 aten = torch.ops.aten
 
@@ -353,8 +355,6 @@ class _SweepKernel:
     def __init__(self, gm, dtype, carry=None):
         import ctypes
         import hashlib
-        import subprocess
-        import tempfile
 
         if torch.backends.cpu.get_cpu_capability() != "AVX512":
             raise NotLanes("the C++ sweep kernels are written for AVX-512")
@@ -370,22 +370,9 @@ class _SweepKernel:
         cxx = os.environ.get("CXX") or torch._inductor.config.cpp.cxx[-1] or "g++"
         # -march=native: the CPU is part of the key, in case a cache dir is shared between machines
         digest = hashlib.sha256("\n".join((src, cxx, *self._CXXFLAGS, torch.__version__, _cpu_id())).encode())
-        digest = digest.hexdigest()[:32]
-        from torch._inductor.runtime.cache_dir_utils import cache_dir
-        folder = os.path.join(cache_dir(), "metatune_sweeps")  # under inductor's: cold means cold
-        os.makedirs(folder, exist_ok=True)
-        so = os.path.join(folder, f"{digest}.so")
-        if not os.path.exists(so):
-            with tempfile.TemporaryDirectory(dir=folder) as tmp:
-                cpp = os.path.join(tmp, "sweep.cpp")
-                with open(cpp, "w") as f:
-                    f.write(src)
-                res = subprocess.run([cxx, *self._CXXFLAGS, cpp, "-o", os.path.join(tmp, "sweep.so")],
-                                     capture_output=True, text=True)
-                if res.returncode:
-                    raise RuntimeError(f"C++ compile of a sweep kernel failed: {res.stderr[-2000:]}")
-                os.replace(os.path.join(tmp, "sweep.so"), so)  # atomic: a parallel process sees all or none
-        self.lib = ctypes.CDLL(so)
+        # a private per-user directory; the library is loaded only if it matches the digest
+        # its build recorded, else rebuilt (kernel_cache)
+        self.lib = load_library(digest.hexdigest()[:32], src, cxx, self._CXXFLAGS)
         self.lib.set_math(*(ctypes.c_void_p(f) for f in fns))
         self.lib.sweep.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p]
         self.lib.sweep.restype = None

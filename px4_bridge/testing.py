@@ -28,6 +28,53 @@ def linked(peer, port: int, timeout: float = 5.0):
         peer.stop()
 
 
+def peer_clock_rates(link, seconds: float, timeout: float = 120.0) -> dict:
+    """Messages per second *of the peer's own clock*, by type, over at least ``seconds`` of it.
+
+    A loaded machine slows the peer down (its clock falls behind wall time when it cannot
+    keep up, as a lockstep SITL's does), so counts over the bridge's clock measure the
+    machine, not the peer. Here the window is bounded by two GPS_GLOBAL_ORIGIN messages the
+    link asks for (REQUEST_MESSAGE), which carry the peer's time (``time_usec``): the peer
+    sends in order on one socket, loopback keeps the order, and the link counts in order, so
+    the counts taken as each marker arrives differ by exactly what the peer sent between
+    those two instants. The markers themselves (their GPS_GLOBAL_ORIGIN and COMMAND_ACK) are
+    not counted. ``timeout``: wall-clock bound of the whole measurement (a failure bound only)."""
+    from .link import M, LinkTimeout
+
+    last_gps, marks = [None], []
+
+    def on(msg):  # on the link's receive thread, which alone updates the counts: a consistent snapshot
+        if msg.get_type() == "GPS_GLOBAL_ORIGIN":
+            last_gps[0] = (msg.time_usec * 1e-6, dict(link.counts))
+        elif msg.get_type() == "COMMAND_ACK" and msg.command == M.MAV_CMD_REQUEST_MESSAGE:
+            marks.append(last_gps[0])  # the peer sends the message asked for, then its ack
+
+    def mark():
+        n = len(marks)
+        link.request_message("GPS_GLOBAL_ORIGIN", timeout=10.0, retries=2)
+        link.wait_for(lambda: len(marks) > n, 10.0, "the REQUEST_MESSAGE marker")
+        return len(marks) - 1
+
+    t_end = time.monotonic() + timeout
+    link.add_listener(on)
+    try:
+        first = mark()
+        while True:
+            link.clock.sleep(seconds - (marks[-1][0] - marks[first][0]))
+            last = mark()
+            if marks[last][0] - marks[first][0] >= seconds:
+                break
+            if time.monotonic() > t_end:
+                raise LinkTimeout(f"the peer's clock did not advance {seconds} s in {timeout} s of wall time")
+    finally:
+        link.remove_listener(on)
+    (t0, c0), (t1, c1) = marks[first], marks[last]
+    extra = last - first  # markers inside the window: GPS_GLOBAL_ORIGIN first+1..last, acks first..last-1
+    counts = {k: v - c0.get(k, 0) - (extra if k in ("GPS_GLOBAL_ORIGIN", "COMMAND_ACK") else 0)
+              for k, v in c1.items()}
+    return {k: n / (t1 - t0) for k, n in counts.items() if n > 0}
+
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 

@@ -1,5 +1,10 @@
 """px4_bridge.link against the PX4-like peer over real UDP on 127.0.0.1: handshake,
-timeouts, heartbeats, message rates, commands, telemetry conversion (and its pure parts)."""
+timeouts, heartbeats, message rates, commands, telemetry conversion (and its pure parts).
+
+Rates are counted against the peer's own clock (``testing.peer_clock_rates``): a loaded
+machine slows the in-process peer down (its vehicle time falls behind wall time), which
+changes messages per wall second but not per vehicle second. Waits have generous bounds:
+they end as soon as what they wait for happens."""
 from __future__ import annotations
 
 import math
@@ -16,7 +21,7 @@ from px4_bridge.convert import LocalProjection, R_from_yaw, R_to_quat, quat_to_R
 from px4_bridge.link import M, CommandFailed, LinkTimeout, MavLink, SetpointStreamer
 from px4_bridge.peer import Px4Peer
 from px4_bridge.telemetry import MAV_FRAME_BODY_FRD, from_odometry
-from px4_bridge.testing import free_udp_port, linked
+from px4_bridge.testing import free_udp_port, linked, peer_clock_rates
 
 
 @pytest.fixture
@@ -54,11 +59,11 @@ def test_no_peer_is_a_clean_timeout_not_a_hang():
 def test_handshake_heartbeat_and_default_rates(peer_and_link):
     peer, link = peer_and_link
     assert link.target_system == px4.PX4_SYSID and link.mode_name == "AUTO.LOITER" and not link.armed
-    rates = link.message_rates(1.0)
+    rates = peer_clock_rates(link, 1.0)
     for name, hz in (("ATTITUDE", 100), ("ATTITUDE_QUATERNION", 50), ("LOCAL_POSITION_NED", 30), ("ODOMETRY", 30)):
-        assert rates.get(name, 0) == pytest.approx(hz, rel=0.25), (name, rates)
+        assert rates.get(name, 0) == pytest.approx(hz, rel=0.1), (name, rates)  # ±1 message per window
     assert "HIL_STATE_QUATERNION" not in rates  # ground truth only on request
-    link.wait_for(lambda: link.counts["HEARTBEAT"] >= 2, 1.5, "a second HEARTBEAT (1 Hz)")
+    link.wait_for(lambda: link.counts["HEARTBEAT"] >= 2, 30.0, "a second HEARTBEAT (1 Hz)")
     assert peer.gcs_heartbeats >= 1  # the link's 1 Hz GCS heartbeat reaches the vehicle
 
 
@@ -67,20 +72,22 @@ def test_message_interval_is_acked_and_applied(peer_and_link):
     link.set_message_interval("ODOMETRY", 100.0)
     link.set_message_interval("HIL_STATE_QUATERNION", 50.0)
     link.set_message_interval("ATTITUDE", -1)  # stop it
-    rates = link.message_rates(1.0)
-    assert rates.get("ODOMETRY", 0) == pytest.approx(100, rel=0.2)
-    assert rates.get("HIL_STATE_QUATERNION", 0) == pytest.approx(50, rel=0.2)
-    assert rates.get("ATTITUDE", 0) < 5
+    assert {k: peer.rates[k] for k in ("ODOMETRY", "HIL_STATE_QUATERNION", "ATTITUDE")} == \
+        {"ODOMETRY": 100.0, "HIL_STATE_QUATERNION": 50.0, "ATTITUDE": 0.0}  # what the peer was told
+    rates = peer_clock_rates(link, 1.0)  # and what it sends, per second of its own clock
+    assert rates.get("ODOMETRY", 0) == pytest.approx(100, rel=0.05), rates
+    assert rates.get("HIL_STATE_QUATERNION", 0) == pytest.approx(50, rel=0.05), rates
+    assert "ATTITUDE" not in rates  # none at all: the window opens after the ack of the stop
     with pytest.raises(CommandFailed):  # an id the autopilot does not stream: FAILED, not a timeout
-        link.command_long(M.MAV_CMD_SET_MESSAGE_INTERVAL, (9999, 1e4), timeout=0.5, retries=0, what="bogus interval")
+        link.command_long(M.MAV_CMD_SET_MESSAGE_INTERVAL, (9999, 1e4), timeout=10.0, retries=0, what="bogus interval")
 
 
 def test_telemetry_in_the_package_convention(peer_and_link):
     peer, link = peer_and_link
     link.set_message_interval("HIL_STATE_QUATERNION", 50.0)
     link.request_message("GPS_GLOBAL_ORIGIN")
-    est = link.wait_estimate(2.0)
-    link.wait_for(lambda: link.truth, 2.0, "truth")
+    est = link.wait_estimate(10.0)
+    link.wait_for(lambda: link.truth, 10.0, "truth")
     truth = link.truth
     for s in (est, truth):
         assert np.allclose(s.R @ s.R.T, np.eye(3), atol=1e-5)
@@ -94,16 +101,16 @@ def test_telemetry_in_the_package_convention(peer_and_link):
 def test_offboard_is_refused_without_a_setpoint_stream_and_accepted_with_one(peer_and_link):
     peer, link = peer_and_link
     with pytest.raises(CommandFailed) as e:
-        link.set_mode("OFFBOARD", timeout=0.5, retries=1)
+        link.set_mode("OFFBOARD", timeout=10.0, retries=0)
     assert e.value.result == 1  # MAV_RESULT_TEMPORARILY_REJECTED, as PX4
     with SetpointStreamer(link, lambda: link.send_attitude_target(px4.TYPE_MASK_ATTITUDE, thrust=0.0), 50.0):
         link.clock.sleep(0.2)
         link.set_mode("OFFBOARD")
-        link.wait_mode("OFFBOARD", 2.5)
+        link.wait_mode("OFFBOARD", 10.0)
         link.arm()
-        link.wait_armed(True, 2.5)
+        link.wait_armed(True, 10.0)
         link.set_mode("AUTO.LAND")  # hand over before the stream stops
-    link.wait_armed(False, 2.0)  # on the ground in AUTO.LAND: disarmed after COM_DISARM_LAND
+    link.wait_armed(False, 10.0)  # on the ground in AUTO.LAND: disarmed after COM_DISARM_LAND
     assert [h for _, h in peer.history][:4] == ["first SET_ATTITUDE_TARGET", "mode OFFBOARD", "armed", "mode AUTO.LAND"]
 
 
@@ -113,20 +120,20 @@ def test_type_mask_semantics_match_px4(peer_and_link):
     with SetpointStreamer(link, lambda: link.send_attitude_target(px4.TYPE_MASK_ATTITUDE, q=q, thrust=0.1), 50.0):
         link.clock.sleep(0.1)
         link.set_mode("OFFBOARD")
-        link.wait_for(lambda: peer.sp is not None, 1.0, "setpoint in OFFBOARD")
+        link.wait_for(lambda: peer.sp is not None, 10.0, "setpoint in OFFBOARD")
     # one message at a time from here (each well inside COM_OF_LOSS_T of the previous)
     assert peer.sp["kind"] == "attitude" and np.allclose(peer.sp["q"], q, atol=1e-6)
     link.send_attitude_target(px4.TYPE_MASK_RATES, rates=(0.1, -0.2, 0.3), thrust=0.2)
-    link.wait_for(lambda: peer.sp["kind"] == "rates" or None, 0.5, "rates setpoint")
+    link.wait_for(lambda: peer.sp["kind"] == "rates" or None, 10.0, "rates setpoint")
     assert np.allclose(peer.sp["rates"], [0.1, -0.2, 0.3], atol=1e-6)
     # neither attitude nor roll/pitch rates: only the thrust of the running setpoint changes
     link.send_attitude_target(px4.TM_ATTITUDE_IGNORE | px4.TM_ROLL_RATE_IGNORE | px4.TM_PITCH_RATE_IGNORE,
                               thrust=0.3)
-    link.wait_for(lambda: abs(peer.sp["thrust"] - 0.3) < 1e-6 or None, 0.5, "thrust-only update")
+    link.wait_for(lambda: abs(peer.sp["thrust"] - 0.3) < 1e-6 or None, 10.0, "thrust-only update")
     assert peer.sp["kind"] == "rates"
     # position only: velocity and acceleration ignored (bits 8..256), yaw ignored (1024)
     link.send_position_target((1.0, 2.0, -3.0), type_mask=0b0101_1111_1000)
-    link.wait_for(lambda: peer.sp["kind"] == "position" or None, 0.5, "position setpoint")
+    link.wait_for(lambda: peer.sp["kind"] == "position" or None, 10.0, "position setpoint")
     assert np.allclose(peer.sp["pos"], [1.0, 2.0, -3.0])
     assert np.isnan(peer.sp["vel"]).all() and np.isnan(peer.sp["acc"]).all()
     assert np.isnan(peer.sp["yaw"])
@@ -190,11 +197,11 @@ def test_keep_wanted_drops_unused_types_on_their_header():
 def test_peer_sends_px4s_volume_and_the_link_decodes_only_what_it_uses(peer_and_link):
     """~29 types, ~520 messages/s (PX4 v1.16 SITL's offboard link with ODOMETRY at 100 Hz and
     the truth at 50 Hz); the composition is checked as ratios, which do not depend on how fast
-    a loaded machine lets the peer run."""
+    a loaded machine lets the peer run, over 1.5 s of the peer's own clock."""
     peer, link = peer_and_link
     link.set_message_interval("ODOMETRY", 100.0)
     link.set_message_interval("HIL_STATE_QUATERNION", 50.0)
-    rates = link.message_rates(1.5)
+    rates = peer_clock_rates(link, 1.5)
     assert sum(1 for v in peer.rates.values() if v > 0) == 28  # + STATUSTEXT, COMMAND_ACK, PARAM_VALUE
     assert len(rates) >= 20, sorted(rates)  # the 0.3-0.5 Hz ones may fall outside a 1.5 s window
     total = sum(rates.values())

@@ -87,15 +87,15 @@ def test_bridge_lands_on_telemetry_loss_and_restores_params_later(pair):
     loop, chunk = _hover_loop(link, params, cfg, est.p + [0.0, 0.0, 0.05], 4.0)
     session.enter()
     threading.Timer(0.5, peer.mute, kwargs={"downlink": True}).start()
-    t0 = time.monotonic()
     with pytest.raises(TelemetryLost) as e:
         loop.run(OnlineController(_artefact(), 1), chunk)
-    assert time.monotonic() - t0 < 3.0 and e.value.action == "AUTO.LAND"  # long before the 4 s chunk's end
+    # long before the 4 s chunk's end: counted in ticks, which a loaded machine does not change
+    assert loop.ticks < chunk.n - 100 and e.value.action == "AUTO.LAND"
     assert not session.leave(e.value.action, str(e.value))  # the ack cannot come back ...
     assert peer.mode_name == "AUTO.LAND"  # ... but the command got through
     assert params.original  # not restored while the link is down
     peer.mute(downlink=False)
-    link.wait_for(lambda: link.heartbeat_age() < 0.5 and link.estimate_age() < 0.1, 2.5, "the link back")
+    link.wait_for(lambda: link.heartbeat_age() < 0.5 and link.estimate_age() < 0.1, 30.0, "the link back")
     assert session.restore_params() and peer.params["MC_ROLLRATE_P"] == pytest.approx(0.15)
 
 

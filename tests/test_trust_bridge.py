@@ -32,7 +32,7 @@ from px4_bridge.offboard import (CannotKeepUp, Diverged, Interrupted, LeftOffboa
                                  TelemetryLost, status_of)
 from px4_bridge.params import OriginalsStore, ParamClient, mc_gains, mode_params, read_originals
 from px4_bridge.peer import Px4Peer
-from px4_bridge.testing import free_udp_port, peer_process, stop_process
+from px4_bridge.testing import calibrated_time_scale, free_udp_port, peer_process, stop_process
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAST = {"COM_DISARM_LAND": 0.3, "MPC_LAND_SPEED": 1.5}
@@ -271,56 +271,67 @@ def _tasks(n_tasks, steps=150):
                       altitude=1.0, size=1.0)
 
 
-@pytest.fixture
-def peer_proc():
-    """The peer in its own process, so that it can be frozen (SIGSTOP) like a hung PX4."""
-    port, proc = peer_process("--rate", "125", "--boot-delay", "0.3", "--duration", "120",
-                              *[a for k, v in FAST.items() for a in ("--param", f"{k}={v}")], stderr=subprocess.DEVNULL)
-    try:
-        yield port, proc
-    finally:
-        try:
-            os.kill(proc.pid, signal.SIGCONT)
-        except ProcessLookupError:
-            pass
-        stop_process(proc)
-
-
-def test_a_frozen_peer_gets_its_parameters_back_and_it_is_logged(peer_proc, tmp_path, monkeypatch, caplog):
+def test_a_frozen_peer_gets_its_parameters_back_and_it_is_logged(tmp_path, monkeypatch, caplog):
     """Finding 7: the peer is SIGSTOPped mid-task for longer than heartbeat_timeout. The bridge
     aborts (aborted:link), waits for the vehicle to answer again, restores every parameter
-    (logged) and lands it; the originals file is gone."""
+    (logged) and lands it; the originals file is gone. The peer runs in its own process, so
+    that it can be frozen like a hung PX4.
+
+    The freeze must be what ends the flight. A loaded machine slows the peer's clock (its
+    1 Hz HEARTBEAT then comes less often in wall time: 2 s apart under load, past the 1.5 s
+    timeout here), so both sides run at the time scale measured now
+    (``testing.calibrated_time_scale``), the freeze and every timeout in vehicle seconds; a
+    try whose link was lost before the freeze is the machine's doing and is flown again at
+    half the scale (at most 3 tries)."""
     from px4_bridge.offboard import OffboardLoop
 
-    port, proc = peer_proc
-    orig = tmp_path / "px4_params_original.json"
-    backend = PX4Backend(url=f"udpin:127.0.0.1:{port}", connect_timeout=30.0, settle_s=0.2, prestream_s=0.3,
-                         heartbeat_timeout=1.5, link_wait_s=20.0, command_timeout=0.2, command_retries=2,
-                         max_late_fraction=2.0, param_rate_hz=100.0, v_max=3.0, a_max=6.0, originals_file=str(orig))
-    tick, frozen = OffboardLoop._tick, []
+    tick, frozen, proc = OffboardLoop._tick, [], [None]
+    freeze_s = 2.5  # vehicle s, > heartbeat_timeout
 
     def tick_then_freeze(self, ctl, chunk, k, *a, **kw):
         out = tick(self, ctl, chunk, k, *a, **kw)
         if not frozen and chunk.name == "task 0" and k == 20:
-            os.kill(proc.pid, signal.SIGSTOP)
-            frozen.append(threading.Timer(2.5, os.kill, (proc.pid, signal.SIGCONT)))  # > heartbeat_timeout
+            os.kill(proc[0].pid, signal.SIGSTOP)
+            frozen.append(threading.Timer(self.link.clock.wall(freeze_s), os.kill, (proc[0].pid, signal.SIGCONT)))
             frozen[0].start()
         return out
 
     monkeypatch.setattr(OffboardLoop, "_tick", tick_then_freeze)
-    try:
-        with caplog.at_level(logging.INFO):
-            log = backend.fly(_artefact(), _tasks(1))
-        assert frozen and log.status == ["aborted:link"] and log.halt is None
-        link = backend.link
-        values = {k: ParamClient(link).get(k) for k in FLIGHT_CHANGED}
-        assert all(values[k] == pytest.approx(px4.PARAMS[k].default) for k in FLIGHT_CHANGED), values
-        assert "parameters restored" in caplog.text and "MC_ROLLRATE_I=0.2" in caplog.text
-        assert not orig.exists() and log.info["params_left_changed"] == {}
-    finally:
-        if frozen:
-            frozen[0].join()
-        backend.close()
+    scale, tries = calibrated_time_scale(), []
+    for attempt in range(3):
+        port, proc[0] = peer_process("--rate", "125", "--boot-delay", "0.3", "--duration", "120", "--time-scale",
+                                     str(scale), *[a for k, v in FAST.items() for a in ("--param", f"{k}={v}")],
+                                     stderr=subprocess.DEVNULL)
+        orig = tmp_path / f"px4_params_original_{attempt}.json"
+        # connect_timeout: the peer process imports torch first (a minute and more on a loaded machine)
+        backend = PX4Backend(url=f"udpin:127.0.0.1:{port}", time_scale=scale, connect_timeout=300.0 * scale,
+                             settle_s=0.2, prestream_s=0.3, heartbeat_timeout=1.5, link_wait_s=20.0,
+                             command_timeout=0.2, command_retries=2, max_late_fraction=2.0, param_rate_hz=100.0,
+                             v_max=3.0, a_max=6.0, originals_file=str(orig))
+        caplog.clear()
+        try:
+            with caplog.at_level(logging.INFO):
+                log = backend.fly(_artefact(), _tasks(1))
+            tries.append((scale, log.status, bool(frozen)))
+            if frozen:
+                assert log.status == ["aborted:link"] and log.halt is None, tries
+                link = backend.link
+                values = {k: ParamClient(link).get(k) for k in FLIGHT_CHANGED}
+                assert all(values[k] == pytest.approx(px4.PARAMS[k].default) for k in FLIGHT_CHANGED), values
+                assert "parameters restored" in caplog.text and "MC_ROLLRATE_I=0.2" in caplog.text
+                assert not orig.exists() and log.info["params_left_changed"] == {}
+                return
+        finally:
+            if frozen:
+                frozen[0].join()
+            backend.close()
+            try:
+                os.kill(proc[0].pid, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+            stop_process(proc[0])
+        scale /= 2.0
+    pytest.fail(f"the link was lost before the freeze at every time scale: {tries}")
 
 
 def test_link_loss_mid_grid_writes_the_report_of_what_was_flown(tmp_path, monkeypatch):

@@ -1,9 +1,9 @@
 """Issue 14, finding 12: a CI guard. The core of the bridge tests (parameters with the chosen
 lost packets, the link, the offboard-loss failsafe, the one-autopilot lock; none flies the
-model) runs in a child pytest while two busy processes load both cores of a CI-sized machine;
-it must pass there as it does on a quiet one. (The whole suite, the circle flight included,
-passed twice in a row under the same load: see the issue's note.) The busy processes end by themselves after 10 minutes at most and are stopped by
-PID in a ``finally``."""
+model) runs in a child pytest while four busy processes load the two cores of a CI-sized
+machine (load 5–8, issue 24): it must pass there as it does on a quiet one. The busy
+processes end by themselves after 10 minutes at most and are stopped by PID in a
+``finally``."""
 from __future__ import annotations
 
 import os
@@ -11,6 +11,7 @@ import subprocess
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BUSY_PROCESSES = 4
 BUSY = "import time\nt = time.monotonic()\nwhile time.monotonic() - t < 600.0:\n    pass\n"
 CORE = ["tests/test_px4_params.py", "tests/test_px4_link.py",
         "tests/test_px4_offboard.py::test_peer_failsafe_when_setpoints_stop",
@@ -19,10 +20,10 @@ CORE = ["tests/test_px4_params.py", "tests/test_px4_link.py",
 
 def test_bridge_core_passes_while_both_cores_are_busy():
     busy = [subprocess.Popen([sys.executable, "-c", BUSY], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            for _ in range(2)]
+            for _ in range(BUSY_PROCESSES)]
     try:
         r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *CORE], cwd=ROOT,
-                           capture_output=True, text=True, timeout=300)
+                           capture_output=True, text=True, timeout=540)
         assert all(p.poll() is None for p in busy)  # the load was on for the whole run
     finally:
         for p in busy:
