@@ -72,10 +72,13 @@ def prepare(link, params, cfg, tasks, truth: bool, seed: int = 0) -> FlightEnvir
     return env
 
 
-def wait_ready(env: FlightEnvironment, link, tol_xy: float = 0.05, tol_z: float = 0.15, timeout: float = 15.0):
+def wait_ready(env: FlightEnvironment, link, tol_xy: float = 0.05, tol_z: float = 0.05, timeout: float = 15.0,
+               hold_s: float = 2.0):
     """With the mocap source: wait (bounded, vehicle s) until PX4's estimate agrees with the
     truth within ``tol_xy`` m horizontally and ``tol_z`` m vertically (EKF2 switched sources);
-    returns the latest estimate. The mocap's frame is reset first (:meth:`MocapSource.reset`)."""
+    and still so ``hold_s`` later (measured: arming right after the switch was refused, "Resolve
+    system health failures first"); returns the latest estimate. The mocap's frame is reset
+    first (:meth:`MocapSource.reset`)."""
     if env.mocap is None:
         return link.estimate
     env.mocap.reset()   # every EKF2 parameter is in now: have EKF2 take the mocap's height, not keep a bias
@@ -86,9 +89,17 @@ def wait_ready(env: FlightEnvironment, link, tol_xy: float = 0.05, tol_z: float 
             return False
         d = est.p - tr.p
         return float(np.hypot(d[0], d[1])) < tol_xy and abs(float(d[2])) < tol_z
+    what = (f"PX4's estimate within {tol_xy * 100:.0f} cm (horizontal) and {tol_z * 100:.0f} cm (vertical) of "
+            f"the mocap source for {hold_s:g} s")
+    t_end = link.clock.now() + timeout
     try:
-        link.wait_for(fused, timeout, f"PX4's estimate within {tol_xy * 100:.0f} cm (horizontal) and "
-                                      f"{tol_z * 100:.0f} cm (vertical) of the mocap source")
+        while True:   # and for hold_s on end: right after the switch PX4's health checks refuse to arm
+            link.wait_for(fused, max(t_end - link.clock.now(), 0.0), what)
+            link.clock.sleep(hold_s)
+            if fused():
+                break
+            if link.clock.now() >= t_end:
+                raise LinkError(f"timed out after {timeout:g} s waiting for {what}")
     except LinkError as e:
         est, tr = link.estimate, link.truth
         gap = "no estimate or truth" if est is None or tr is None else \

@@ -50,14 +50,16 @@ def ekf2_params(delay_ms: float, noise_pos: float, noise_att: float) -> Dict[str
     """The EKF2 parameters that make the mocap stream its only position and yaw source."""
     if not 0.0 <= delay_ms <= 300.0:
         raise ValueError(f"backend.mocap_delay_ms must lie in [0, 300] ms (EKF2_EV_DELAY), got {delay_ms}")
-    out = {"EKF2_EV_CTRL": EV_CTRL_POS_YAW, "EKF2_GPS_CTRL": 0, "EKF2_BARO_CTRL": 0,
-            "EKF2_HGT_REF": HGT_REF_VISION, "EKF2_MAG_TYPE": MAG_TYPE_NONE, "EKF2_EV_NOISE_MD": 1,
-            # PX4's lower bounds: 0.01 m, 0.05 rad; a mocap's own noise is below them
-            "EKF2_EVP_NOISE": max(0.01, 3.0 * noise_pos), "EKF2_EVA_NOISE": max(0.05, 3.0 * noise_att),
-            "EKF2_EV_DELAY": float(delay_ms),
-            # SIH's simulated range finder would otherwise be fused for height near the ground
-            # (EKF2_RNG_CTRL 1, "conditional"): 3–7 cm from the mocap's height, measured on SIH
-            "EKF2_RNG_CTRL": 0}
+    # the order is the order they are written: vision must be the height reference before vision
+    # fusion starts (EKF2_EV_CTRL last), or EKF2 starts it with a height bias that it keeps
+    # (ev_height_control.cpp) instead of resetting its height to the mocap's
+    out = {"EKF2_HGT_REF": HGT_REF_VISION, "EKF2_GPS_CTRL": 0, "EKF2_BARO_CTRL": 0,
+           # SIH's simulated range finder would otherwise be fused for height near the ground
+           # (EKF2_RNG_CTRL 1, "conditional"): 3–7 cm from the mocap's height, measured on SIH
+           "EKF2_RNG_CTRL": 0, "EKF2_MAG_TYPE": MAG_TYPE_NONE, "EKF2_EV_NOISE_MD": 1,
+           # PX4's lower bounds: 0.01 m, 0.05 rad; a mocap's own noise is below them
+           "EKF2_EVP_NOISE": max(0.01, 3.0 * noise_pos), "EKF2_EVA_NOISE": max(0.05, 3.0 * noise_att),
+           "EKF2_EV_DELAY": float(delay_ms), "EKF2_EV_CTRL": EV_CTRL_POS_YAW}
     assert tuple(out) == px4.MOCAP_PARAMS
     return out
 

@@ -114,5 +114,5 @@ PARAMS = {
     "EKF2_RNG_CTRL": ParamSpec(1, 0, 2, is_int=True),  # range-finder height (SIH simulates one)
 }
 # the EKF2 parameters the mocap state source owns (set, originals kept, restored like the gains)
-MOCAP_PARAMS = ("EKF2_EV_CTRL", "EKF2_GPS_CTRL", "EKF2_BARO_CTRL", "EKF2_HGT_REF", "EKF2_MAG_TYPE",
-                "EKF2_EV_NOISE_MD", "EKF2_EVP_NOISE", "EKF2_EVA_NOISE", "EKF2_EV_DELAY", "EKF2_RNG_CTRL")
+MOCAP_PARAMS = ("EKF2_HGT_REF", "EKF2_GPS_CTRL", "EKF2_BARO_CTRL", "EKF2_RNG_CTRL", "EKF2_MAG_TYPE",
+                "EKF2_EV_NOISE_MD", "EKF2_EVP_NOISE", "EKF2_EVA_NOISE", "EKF2_EV_DELAY", "EKF2_EV_CTRL")
