@@ -196,7 +196,7 @@ class Hil:
 
     def _report(self, cells, wall, left) -> dict:
         a = self.args
-        lines = [f"# Table II on PX4 v1.16 SITL (SIH quad-X)", "",
+        lines = ["# Table II on PX4 v1.16 SITL (SIH quad-X)", "",
                  f"Position RMSE (m), mean ± std over seeds {a.seeds} of the ok flights, {a.duration:g} s tasks, "
                  f"speed factor {a.speed_factor:g}, state source `{a.state_source}`; baseline `{a.baseline}`, "
                  f"policy `{a.policy}`; stock = PX4's mc_pos_control (stock parameters). "

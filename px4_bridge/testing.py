@@ -151,3 +151,22 @@ def calibrated_time_scale(control_hz: float = 100.0, peer_hz: float = 125.0, dut
     scale = max(lo, min(hi, duty / load))
     log.info("time scale %.2f (controller %.2f ms, peer tick %.2f ms per tick)", scale, c_ctl * 1e3, c_peer * 1e3)
     return scale
+
+
+def peer_and_link(decode: str = "used", **peer_kw):
+    """A started in-process :class:`~px4_bridge.peer.Px4Peer` on a free UDP port (``peer_kw``:
+    its options, e.g. ``params=``, ``loss=``, ``uid=``) and a :class:`~px4_bridge.link.MavLink`
+    connected to it (``decode`` as MavLink takes it); yields ``(peer, link)`` once and closes
+    both after, so a pytest fixture is ``yield from peer_and_link(...)``."""
+    from .link import MavLink
+    from .peer import Px4Peer
+    port = free_udp_port()
+    peer = Px4Peer(port, 0, boot_delay=0.2, rate_hz=125.0, **peer_kw).start()
+    link = None
+    try:
+        link = MavLink(f"udpin:127.0.0.1:{port}", decode=decode).connect(5.0)
+        yield peer, link
+    finally:
+        if link is not None:
+            link.close()
+        peer.stop()

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 from pymavlink import mavutil
 
 from px4_bridge import px4

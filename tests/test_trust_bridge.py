@@ -32,7 +32,7 @@ from px4_bridge.offboard import (CannotKeepUp, Diverged, Interrupted, LeftOffboa
                                  TelemetryLost, status_of)
 from px4_bridge.params import OriginalsStore, ParamClient, mc_gains, mode_params, read_originals
 from px4_bridge.peer import Px4Peer
-from px4_bridge.testing import calibrated_time_scale, free_udp_port, peer_process, stop_process
+from px4_bridge.testing import calibrated_time_scale, free_udp_port, peer_and_link, peer_process, stop_process
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAST = {"COM_DISARM_LAND": 0.3, "MPC_LAND_SPEED": 1.5}
@@ -50,23 +50,9 @@ def _link(port, timeout=5.0):
     return MavLink(f"udpin:127.0.0.1:{port}").connect(timeout)
 
 
-def _peer_and_link(params):
-    """A started in-process peer with ``params`` and a link to it; both closed afterwards."""
-    port = free_udp_port()
-    peer = Px4Peer(port, 0, boot_delay=0.2, rate_hz=125.0, params=params).start()
-    link = None
-    try:
-        link = _link(port)
-        yield peer, link
-    finally:
-        if link is not None:
-            link.close()
-        peer.stop()
-
-
 @pytest.fixture
 def pair():
-    yield from _peer_and_link(FAST)
+    yield from peer_and_link(params=FAST)
 
 
 def _defaults(params: dict, names) -> bool:
@@ -383,7 +369,7 @@ def test_link_loss_mid_grid_writes_the_report_of_what_was_flown(tmp_path, monkey
 @pytest.fixture
 def grounded_pair():
     """A peer whose auto-disarms are off (the vehicle may sit armed on the ground) and a link."""
-    yield from _peer_and_link({"COM_DISARM_LAND": -1.0, "COM_DISARM_PRFLT": -1.0})
+    yield from peer_and_link(params={"COM_DISARM_LAND": -1.0, "COM_DISARM_PRFLT": -1.0})
 
 
 def test_late_ticks_are_an_abort_not_a_crash(grounded_pair, monkeypatch):

@@ -38,7 +38,7 @@ from px4_bridge.params import (OWNED, OriginalsRefused, OriginalsStore, ParamCli
 from metatune_torch.evaluation.backend import BackendError
 from px4_bridge.peer import Px4Peer
 from px4_bridge.peer.vehicle import DEFAULT_UID
-from px4_bridge.testing import calibrated_time_scale, free_udp_port, peer_process, stop_process
+from px4_bridge.testing import calibrated_time_scale, free_udp_port, peer_and_link, peer_process, stop_process
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAST = {"COM_DISARM_LAND": 0.3, "MPC_LAND_SPEED": 1.5}
@@ -274,22 +274,9 @@ def test_peer_autosave_model_catches_writes_that_are_not_paced():
 
 
 # -- 13: a lost confirmation, over UDP ------------------------------------------------------------------
-def _peer_and_link(decode="used", **kw):
-    port = free_udp_port()
-    peer = Px4Peer(port, 0, boot_delay=0.2, rate_hz=125.0, **kw).start()
-    link = None
-    try:
-        link = MavLink(f"udpin:127.0.0.1:{port}", decode=decode).connect(5.0)
-        yield peer, link
-    finally:
-        if link is not None:
-            link.close()
-        peer.stop()
-
-
 @pytest.fixture
 def pair():
-    yield from _peer_and_link(params=FAST)
+    yield from peer_and_link(params=FAST)
 
 
 def test_a_set_whose_confirmation_is_lost_is_restored_by_reading_it_back(pair, tmp_path, caplog):
@@ -339,7 +326,7 @@ def test_random_loss_never_claims_a_parameter_back_that_is_not():
     """The issue's reproduction: 50 % loss each way (seed 0). Whatever is lost, after the restore
     every owned parameter is either at its original on the vehicle or still in the file (and
     reported), never dropped from the record while changed."""
-    gen = _peer_and_link(loss=0.5, seed=0, params=FAST)
+    gen = peer_and_link(loss=0.5, seed=0, params=FAST)
     peer, link = next(gen)
     try:
         store = OriginalsStore(None)
@@ -543,7 +530,7 @@ def test_the_file_records_the_vehicle_and_a_later_session_on_it_keeps_the_origin
 
 
 def test_a_link_that_decodes_autopilot_version_records_the_board_uid(tmp_path):
-    gen = _peer_and_link(decode="all", uid=0x1234)
+    gen = peer_and_link(decode="all", uid=0x1234)
     peer, link = next(gen)
     try:
         path = tmp_path / "o.json"
@@ -555,7 +542,7 @@ def test_a_link_that_decodes_autopilot_version_records_the_board_uid(tmp_path):
 
 
 def test_wait_disarmed_needs_a_heartbeat_saying_so(tmp_path):
-    gen = _peer_and_link(params={"COM_DISARM_PRFLT": -1.0})  # no auto-disarm: it stays armed on the ground
+    gen = peer_and_link(params={"COM_DISARM_PRFLT": -1.0})  # no auto-disarm: it stays armed on the ground
     peer, link = next(gen)
     try:
         pc = ParamClient(link)
