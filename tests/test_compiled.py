@@ -14,6 +14,8 @@ import shutil
 import pytest
 import torch
 
+AVX512 = torch.backends.cpu.get_cpu_capability() == "AVX512"
+
 from conftest import make_inputs
 from metatune_torch import layout as L
 from metatune_torch.adjoint import adjoint_loss
@@ -183,8 +185,8 @@ def test_loop_fingerprint_sees_configuration_changes():
 @needs_compile
 def test_one_kernel_serves_every_batch_size(loop, engine):
     """B is an argument of the C++ sweep kernels: a new batch size (11, not a multiple of the
-    vector width, so the masked tail lanes run) compiles nothing and still gives the eager
-    numbers, rollout and gradient, float64 and (loosely) float32."""
+    vector width, so the masked tail lanes run) compiles nothing (AVX-512) and still gives the
+    eager numbers, rollout and gradient, float64 and (loosely) float32 (every CPU)."""
     for dtype, tol in ((torch.float64, RTOL), (torch.float32, 2e-5)):
         x0, xh0, ref, dist, noise = make_inputs(B=11, N=N, dtype=dtype)
         gains = default_gains(11, 1, dtype)
@@ -195,7 +197,9 @@ def test_one_kernel_serves_every_batch_size(loop, engine):
             g = gains.clone().requires_grad_()
             loss, ro = adjoint_loss(loop, g, x0, xh0, ref, dist, noise, path=path)
             results[path] = (loss.detach(), ro.x, *torch.autograd.grad(loss.sum(), g))
-            if dtype == torch.float64 and path == "compiled":
+            # only the C++ sweep kernels take B as an argument; without AVX-512 the engine's
+            # per-step inductor graphs are specialised on B (the numbers must agree all the same)
+            if dtype == torch.float64 and path == "compiled" and AVX512:
                 assert len(engine._graphs) == before, "a new batch size compiled a new kernel"
         for i, (a, e) in enumerate(zip(results["compiled"], results["eager"])):
             err = ((a - e).abs().max() / e.abs().max()).item()

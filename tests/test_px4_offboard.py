@@ -142,7 +142,9 @@ def test_ctrl_c_lands_and_restores(pair, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         backend.fly(_artefact(), tasks)
     assert fired
-    assert peer.mode_name == "AUTO.LAND" and peer.armed and peer.plant.state[2] < -0.2
+    # the landing is commanded, not waited for; the parameters' restore before fly() returns is
+    # paced around PX4's autosave (up to 2.5 s), so the peer may be down by then: not asserted
+    assert peer.mode_name == "AUTO.LAND"
     assert peer.type_masks.get(px4.TYPE_MASK_ATTITUDE, 0) > 50 and px4.TYPE_MASK_RATES not in peer.type_masks
     assert all(peer.params[k] == pytest.approx(px4.PARAMS[k].default) for k in ("MC_ROLLRATE_P", "MC_YAWRATE_I"))
     backend.link = None
