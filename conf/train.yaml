@@ -33,7 +33,30 @@ hydra:
   job:
     chdir: false
   run:
-    dir: outputs/train/${mode}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: ${resume_or:${trainer.resume},outputs/train/${mode}/${now:%Y-%m-%d_%H-%M-%S}}   # a resume: its run dir
+  # train.py writes .hydra/ itself once the run can start (a refused run must not rewrite the
+  # files of the run it was refused from); the callback claims the run dir before Hydra uses it
+  output_subdir: null
+  callbacks:
+    run_dir_guard:
+      _target_: metatune_torch.training.run_dir.RunDirGuard
+  job_logging:  # status on stdout, warnings and errors on stderr; train.log survives a full disk
+    filters:
+      below_warning:
+        (): metatune_torch.training.cli_logging.BelowLevel
+        level: WARNING
+    handlers:
+      console:
+        filters: [below_warning]
+      errors:
+        class: logging.StreamHandler
+        formatter: simple
+        stream: ext://sys.stderr
+        level: WARNING
+      file:
+        class: metatune_torch.training.cli_logging.RunLogFileHandler
+    root:
+      handlers: [console, errors, file]
   sweep:
     dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}_${mode}

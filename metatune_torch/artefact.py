@@ -34,6 +34,7 @@ shapes; a file larger than ``MAX_FILE_BYTES`` is not read) and names the caller'
 from __future__ import annotations
 
 import functools
+import io
 import math
 import os
 import re
@@ -68,18 +69,36 @@ _POLICY_SHAPES = {"lo": lambda i, h: (18,), "span": lambda i, h: (18,), "net.0.w
 
 
 def atomic_save(obj, path: str):
-    """``torch.save`` to a temporary file in the same folder, then rename over ``path``,
-    so a crash mid-write never leaves a truncated file behind (a kill can leave the
-    temporary ``.tmp-*.pt``; ``training.checkpoint.clean_temp_files`` removes those)."""
+    """``torch.save`` ``obj`` to ``path`` whole or not at all (:func:`write_atomic`). Serialised in
+    memory first, so a write that fails (disk full, file size limit) is an ``OSError`` naming
+    ``path`` and its errno (torch.save streaming into a file reports it as an opaque
+    ``RuntimeError``)."""
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    write_atomic(path, buf.getbuffer())
+
+
+def write_atomic(path: str, data) -> None:
+    """``data`` (bytes) to a temporary file beside ``path``, fsync, rename over ``path``, with the
+    permissions an ``open()`` would give it (a kill can leave the temporary ``.tmp-*.pt``;
+    ``training.checkpoint.clean_temp_files`` removes those). An ``OSError`` names ``path``, not
+    the temporary file."""
     folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=TMP_PREFIX, suffix=TMP_SUFFIX)
     try:
         with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        umask = os.umask(0o22)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private
         os.replace(tmp, path)
+    except OSError as e:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise OSError(e.errno, e.strerror, path) from None
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

@@ -13,8 +13,10 @@ stopped.
 
 A run folder that already holds a run (``checkpoint.pt``, ``artefact.pt`` or TensorBoard
 events in ``tb/``) is refused unless ``trainer.resume`` continues it or
-``trainer.overwrite=true`` replaces it (:func:`protect_run_dir`). A resumed run must have
-the config it was started with except for :data:`RESUME_MAY_CHANGE` (:func:`config_diff`).
+``trainer.overwrite=true`` replaces it (:func:`protect_run_dir`; the old run's files are
+removed by :func:`remove_run` only once the new run has been built and can start). A
+resumed run must have the config it was started with except for :data:`RESUME_MAY_CHANGE`
+(:func:`config_diff`).
 """
 from __future__ import annotations
 
@@ -44,7 +46,14 @@ RESUME_MAY_CHANGE = ("trainer.steps", "trainer.stop_after", "trainer.resume", "t
                      "trainer.path", "logger.*", "threads")
 
 
+class RunDirError(ValueError):
+    """A run folder that cannot be used as asked (holds another run, is in use by another
+    training, cannot be written): one line naming the folder and the setting that chose it."""
+
+
 def save_checkpoint(folder: str, step: int, tunable, optimizer, history: list, config: dict, facts: dict = None):
+    """Write ``folder/checkpoint.pt`` atomically (``artefact.atomic_save``: a write that fails,
+    disk full, is an ``OSError`` naming the file; the previous checkpoint is left as it was)."""
     atomic_save({"format": FORMAT, "step": int(step), "tunable": tunable.state_dict(),
                  "optimizer": optimizer.state_dict(), "history": history, "config": config or {},
                  "facts": facts or {}}, os.path.join(folder, NAME))
@@ -122,29 +131,44 @@ def run_markers(folder: str, include_tb: bool = True) -> list:
     return out
 
 
-def protect_run_dir(folder: str, resume, overwrite: bool, include_tb: bool = True, remove: bool = True):
-    """Refuse a run folder that already holds a run unless it is resumed or ``overwrite``;
-    with ``overwrite`` (and ``remove``), delete the old run's files first (logged)."""
+def protect_run_dir(folder: str, resume, overwrite: bool, include_tb: bool = True, remove: bool = True) -> list:
+    """Refuse a run folder that already holds a run unless it is resumed or ``overwrite``
+    (:class:`RunDirError`); returns what an ``overwrite`` will replace. With ``remove`` that
+    is deleted at once (logged); callers that still have to validate the new run pass
+    ``remove=False`` and call :func:`remove_run` once it can start."""
     if resume and overwrite:
         raise ValueError("trainer.overwrite=true and trainer.resume exclude each other: resume continues the run "
                          "in its folder, overwrite replaces it")
     if resume:
-        return
+        return []
     found = run_markers(folder, include_tb)
     if not found:
-        return
+        return []
     if not overwrite:
-        raise ValueError(f"run dir {folder!r} already holds a run ({', '.join(found)}): continue it with "
-                         f"trainer.resume={folder}, replace it with trainer.overwrite=true, or choose another "
-                         "hydra.run.dir")
+        raise RunDirError(f"run dir {folder!r} already holds a run ({', '.join(found)}): continue it with "
+                          f"trainer.resume={folder}, replace it with trainer.overwrite=true, or choose another "
+                          "hydra.run.dir")
     if remove:
-        for m in found:
-            p = os.path.join(folder, m.rstrip("/"))
-            if os.path.isdir(p):
-                shutil.rmtree(p)
-            else:
-                os.unlink(p)
-        log.warning("trainer.overwrite=true: removed the previous run's %s from %s", ", ".join(found), folder)
+        remove_run(folder, found)
+    return found
+
+
+def remove_run(folder: str, found) -> list:
+    """Delete the run markers ``found`` (names from :func:`run_markers`) from ``folder``,
+    logged; returns what was removed."""
+    removed = []
+    for m in found:
+        p = os.path.join(folder, m.rstrip("/"))
+        if os.path.isdir(p) and not os.path.islink(p):
+            shutil.rmtree(p)
+        elif os.path.lexists(p):
+            os.unlink(p)
+        else:
+            continue
+        removed.append(m)
+    if removed:
+        log.warning("trainer.overwrite=true: removed the previous run's %s from %s", ", ".join(removed), folder)
+    return removed
 
 
 def flatten(d, prefix: str = "") -> dict:

@@ -20,15 +20,26 @@ crashed, exports nothing (``result["refused"]`` says why). Task batches are draw
 ``seed + step``, validation tasks once from ``val_seed``, so a resumed run continues exactly
 where it stopped; it must have the settings it was started with (``checkpoint.config_diff``:
 only ``checkpoint.RESUME_MAY_CHANGE`` may differ). A run folder that already holds a run is
-refused unless resumed or ``trainer.overwrite=true`` (``checkpoint.protect_run_dir``).
+refused unless resumed or ``trainer.overwrite=true`` (``checkpoint.protect_run_dir``); the
+old run's files are removed only when :meth:`Trainer.fit` has flown its first validation,
+so a run that cannot be built or started leaves them as they were.
 :func:`check_config` checks the composed config's values cheaply, before anything is built.
+
+Ctrl-C (SIGINT, one process): a gradient or a validation in flight is abandoned at once
+(neither changes the state); anywhere else the step is finished first. The state at that
+step boundary is checkpointed and ``fit`` returns with ``result["interrupted"]``, so the
+run resumes to the same numbers as one never interrupted.
 """
 from __future__ import annotations
 
+import errno
 import logging
 import math
 import os
+import signal
+import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, fields
 from typing import Callable, Optional
 
@@ -44,7 +55,7 @@ from ..rollout import rollout
 from ..tasks import TaskBatch, TaskDistribution
 from ..gain_sources import PolicyGains
 from .checkpoint import (RESUME_MAY_CHANGE, clean_temp_files, config_diff, load_checkpoint, protect_run_dir,
-                         save_checkpoint)
+                         remove_run, save_checkpoint)
 from .gauss_newton import attenuation_hook, gauss_newton_matrix
 from .tb import TBLogger
 from .tunables import PolicyTunable
@@ -109,6 +120,9 @@ class TrainerConfig:
 
 
 OBJECTIVES = ("rmse", "mse")
+# optimizer.lr's upper end: Adam moves each parameter by about lr a step, and a gain logit
+# moved by 10 has saturated its sigmoid (the gain sits on its bound)
+MAX_LR = 10.0
 
 
 def task_weights(objective: str, loss: torch.Tensor, ok: torch.Tensor, n_ok: float) -> torch.Tensor:
@@ -166,8 +180,9 @@ def check_config(cfg: dict):
             if isinstance(x, float) and not math.isfinite(x):
                 where = f"optimizer.{k}" + (f"[{i}]" if isinstance(v, (list, tuple)) else "")
                 raise ValueError(f"{where} must be finite, got {x}")
-    if "lr" in opt and not (_finite(opt["lr"]) and opt["lr"] > 0):
-        raise ValueError(f"optimizer.lr must be a finite number > 0, got {opt['lr']!r}")
+    if "lr" in opt and not (_finite(opt["lr"]) and 0 < opt["lr"] <= MAX_LR):
+        raise ValueError(f"optimizer.lr must be a finite number > 0 and <= {MAX_LR:g} (Adam moves each parameter "
+                         f"by about lr per step), got {opt['lr']!r}")
     gb = cfg.get("gain_bounds")
     if gb is not None:
         if not isinstance(gb, dict) or set(gb) != {"lo", "hi"}:
@@ -181,11 +196,62 @@ def check_config(cfg: dict):
         ESOShape(**e)
 
 
-def resume_diff(ck: dict, config: dict, facts: dict) -> list:
-    """The settings of a checkpointed run that a resume would change (config and facts)."""
-    diff = config_diff(ck.get("config") or {}, config) if config and ck.get("config") else []
+def _device_type(cfg: dict) -> dict:
+    """``cfg`` with ``device`` reduced to its type: under torchrun each rank has its own
+    ``cuda:N`` and the checkpoint holds rank 0's, the same device as far as the result goes."""
+    if isinstance(cfg, dict) and isinstance(cfg.get("device"), str):
+        cfg = {**cfg, "device": cfg["device"].split(":")[0]}
+    return cfg
+
+
+def resume_diff(ck: dict, config: dict, facts: Optional[dict]) -> list:
+    """The settings of a checkpointed run that a resume would change (config and facts;
+    ``facts=None``: the config only, for a check before the trainer that derives them exists)."""
+    diff = (config_diff(_device_type(ck.get("config")), _device_type(config))
+            if config and ck.get("config") else [])
+    if facts is None:
+        return diff
     keys = {d.split(":")[0] for d in diff}
     return diff + [d for d in config_diff(ck.get("facts") or {}, facts) if d.split(":")[0] not in keys]
+
+
+class _Interrupts:
+    """SIGINT while :meth:`Trainer.fit` runs in one process: inside :meth:`section` (a gradient
+    or a validation, which change no state) a ``KeyboardInterrupt`` at once; elsewhere only
+    ``requested``, which the loop reads at the end of the step, so the parameters, the
+    optimizer's state and the step counter always agree when the run stops."""
+
+    def __init__(self):
+        self.requested, self._inside, self._old = False, False, None
+
+    def install(self) -> bool:
+        if threading.current_thread() is not threading.main_thread():
+            return False
+        if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:  # e.g. started in the background: keep it so
+            return False
+        self.requested, self._old = False, signal.signal(signal.SIGINT, self._on_sigint)
+        return True
+
+    def restore(self):
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+            self._old = None
+
+    def _on_sigint(self, signum, frame):
+        self.requested = True
+        if self._inside:
+            self._inside = False
+            raise KeyboardInterrupt
+
+    @contextmanager
+    def section(self):
+        if self.requested:
+            raise KeyboardInterrupt
+        self._inside = True
+        try:
+            yield
+        finally:
+            self._inside = False
 
 
 def _distributed() -> bool:
@@ -208,14 +274,20 @@ class Trainer:
         self.seed, self.dtype, self.device = int(seed), dtype, torch.device(device)
         self.tunable = tunable.to(dtype=dtype, device=self.device)
         self.bounds = tunable.policy.bounds if isinstance(tunable, PolicyTunable) else tunable.bounds
-        self.optimizer = optimizer(self.tunable.parameters())
+        try:
+            self.optimizer = optimizer(self.tunable.parameters())
+        except ValueError as e:  # torch's own checks (betas, eps, weight_decay, ...)
+            raise ValueError(f"optimizer: {e}") from None
         self.out_dir = cfg.resume or out_dir
-        # tb/ is not a marker here: build_trainer has opened this run's writer already
-        # (train.py checks tb/ too, before that)
-        protect_run_dir(self.out_dir, cfg.resume, cfg.overwrite, include_tb=False, remove=self.rank == 0)
+        # what trainer.overwrite replaces, removed when fit starts (_take_over). tb/ is not a
+        # marker here: build_trainer has opened this run's writer already; train.py, which
+        # looks before that, sets replace to include it
+        self.replace = protect_run_dir(self.out_dir, cfg.resume, cfg.overwrite, include_tb=False, remove=False)
+        self._interrupts = _Interrupts()
         self.config = config or {}
         self.gradient_fn = gradient_fn
         self.history, self.step = [], 0
+        self.checkpoint_step = None  # the step of the checkpoint.pt in out_dir this run wrote or resumed
         if cfg.resume:  # checked before anything is written or sampled
             ck = load_checkpoint(cfg.resume)
             diff = resume_diff(ck, self.config, self.facts())
@@ -239,6 +311,7 @@ class Trainer:
                 raise ValueError(f"trainer.resume: {cfg.resume}/checkpoint.pt does not fit this run: "
                                  f"{str(e).splitlines()[0]}") from None
             self.step, self.history = int(ck["step"]), list(ck["history"])
+            self.checkpoint_step = self.step
             log.info("resumed %s at step %d", cfg.resume, self.step)
 
     def facts(self) -> dict:
@@ -292,7 +365,8 @@ class Trainer:
         tasks = self.train_tasks(step)
         self.optimizer.zero_grad(set_to_none=True)
         t0 = time.perf_counter()
-        loss, rmse, crashed, ro = self.gradient(tasks)
+        with self._interrupts.section():
+            loss, rmse, crashed, ro = self.gradient(tasks)
         grad_time = time.perf_counter() - t0
         n_crash = int(crashed.sum())
         if n_crash:
@@ -344,49 +418,110 @@ class Trainer:
             self.tb.figures(step, vt.ref[0, :, :3].cpu(), ro.x[0, :-1, :3].cpu(), ro.gains[0].cpu(), vt.dt, period)
 
     # -- the run --------------------------------------------------------------------------
+    def _take_over(self):
+        """trainer.overwrite: remove the previous run's files now that this run has been built
+        and has flown its first validation, and open a fresh TensorBoard writer (the one
+        build_trainer opened sat in the old tb/)."""
+        found = [m for m in self.replace if os.path.lexists(os.path.join(self.out_dir, m.rstrip("/")))]
+        self.replace = []
+        if not found:
+            return
+        tb_enabled = self.tb.writer is not None
+        if "tb/" in found:
+            self.tb.close()
+        remove_run(self.out_dir, found)
+        if "tb/" in found:
+            self.tb = TBLogger(os.path.join(self.out_dir, "tb"), enabled=tb_enabled)
+
+    def _checkpoint(self):
+        save_checkpoint(self.out_dir, self.step, self.tunable, self.optimizer, self.history, self.config,
+                        self.facts())
+        self.checkpoint_step = self.step
+
     def fit(self) -> dict:
-        cfg = self.cfg
-        lead = self.rank == 0
-        v0 = self.validate() if lead else {"rmse": float("nan")}
+        """Train to ``trainer.steps`` (or ``stop_after`` more); see the module docstring. A
+        failed write (disk full, ...) raises its ``OSError``, the last checkpoint left intact."""
+        # took_over: the run dir holds no other run that a checkpoint of ours would replace
+        run = {"v": {"rmse": float("nan")}, "failed": None, "took_over": not self.replace, "interrupted": False}
+        graceful = self.world == 1 and self._interrupts.install()
+        try:
+            try:
+                self._steps(run)
+            except KeyboardInterrupt:
+                run["interrupted"] = True
+            if (run["interrupted"] and graceful and self.rank == 0 and run["took_over"]
+                    and self.checkpoint_step != self.step):
+                self._checkpoint()  # the state at the step boundary it stopped on
+            return self._result(run)
+        finally:
+            self._interrupts.restore()  # until here a Ctrl-C cannot cut a checkpoint or the export short
+            try:
+                self.tb.close()
+            except OSError:  # the writer's last flush on a full disk: what it held is lost either way
+                pass
+
+    def _steps(self, run: dict):
+        """The initial validation, then the steps; fills ``run`` (last validation, failure, ...)."""
+        cfg, lead = self.cfg, self.rank == 0
+        with self._interrupts.section():
+            v = self.validate() if lead else {"rmse": float("nan")}
+        if lead:
+            self._take_over()
+        run["took_over"] = True
         if self.step == 0 and lead:
-            self._log_val(0, v0)
+            self._log_val(0, v)
+        v.pop("rollout", None)  # only its numbers are kept: a rollout is B·N states
+        run["v"] = v
         rmse_init = self.history[0]["val_rmse"] if self.history else float("nan")
-        log.info("mode=%s: validation RMSE at step %d: %.4f m (initial %.4f m)", self.mode, self.step, v0["rmse"], rmse_init)
+        log.info("mode=%s: validation RMSE at step %d: %.4f m (initial %.4f m)", self.mode, self.step, v["rmse"],
+                 rmse_init)
         end = cfg.steps if cfg.stop_after is None else min(cfg.steps, self.step + cfg.stop_after)
         bar = tqdm(range(self.step, end), initial=self.step, total=cfg.steps, desc=self.mode,
                    disable=not (cfg.progress and lead))
-        v, failed = v0, None
-        for step in bar:
-            m = self.train_step(step)
-            self.step = step + 1
-            bar.set_postfix(rmse=f"{m['rmse']:.4f}", val=f"{v['rmse']:.4f}")
-            if lead and (self.step % cfg.val_every == 0 or self.step == cfg.steps):
-                v = self.validate()
-                self._log_val(self.step, v)
-                log.info("step %d: train RMSE %.4f m, validation RMSE %.4f m (%d crashed), grad %.2f s",
-                         self.step, m["rmse"], v["rmse"], v["crashed"], m["grad_time"])
-            bad = [n for n, p in self.tunable.named_parameters() if not bool(torch.isfinite(p).all())]
-            if bad:  # never checkpoint or export them; the last checkpoint stays the last good state
-                failed = (f"parameters became non-finite at step {self.step} ({', '.join(bad)}; is optimizer.lr "
-                          "too large?); stopped, nothing exported, the last checkpoint is left as it was")
-                log.error("%s", failed)
-                break
-            if lead and (self.step % cfg.checkpoint_every == 0 or self.step == end):
-                save_checkpoint(self.out_dir, self.step, self.tunable, self.optimizer, self.history, self.config,
-                                self.facts())
-        bar.close()
-        result = {"mode": self.mode, "rmse_init": rmse_init, "rmse_val": v["rmse"], "steps": self.step,
-                  "finished": failed is None and self.step >= cfg.steps, "out_dir": self.out_dir}
-        if failed is not None:
-            result["refused"] = failed
-        elif result["finished"] and lead:
+        try:
+            for step in bar:
+                m = self.train_step(step)
+                self.step = step + 1
+                bar.set_postfix(rmse=f"{m['rmse']:.4f}", val=f"{run['v']['rmse']:.4f}")
+                bad = [n for n, p in self.tunable.named_parameters() if not bool(torch.isfinite(p).all())]
+                if bad:  # never checkpoint or export them; the last checkpoint stays the last good state
+                    run["failed"] = (f"parameters became non-finite at step {self.step} ({', '.join(bad)}; is "
+                                     "optimizer.lr too large?); stopped, nothing exported, the last checkpoint is "
+                                     "left as it was")
+                    log.error("%s", run["failed"])
+                    return
+                if lead and (self.step % cfg.val_every == 0 or self.step == cfg.steps):
+                    with self._interrupts.section():
+                        v = self.validate()
+                    self._log_val(self.step, v)
+                    v.pop("rollout", None)
+                    run["v"] = v
+                    log.info("step %d: train RMSE %.4f m, validation RMSE %.4f m (%d crashed), grad %.2f s",
+                             self.step, m["rmse"], v["rmse"], v["crashed"], m["grad_time"])
+                if lead and (self.step % cfg.checkpoint_every == 0 or self.step == end):
+                    self._checkpoint()
+                if self._interrupts.requested:
+                    raise KeyboardInterrupt
+        finally:
+            bar.close()
+
+    def _result(self, run: dict) -> dict:
+        """What :meth:`fit` returns; exports the artefact of a finished run that may be."""
+        v = run["v"]
+        result = {"mode": self.mode, "rmse_init": self.history[0]["val_rmse"] if self.history else float("nan"),
+                  "rmse_val": v["rmse"], "steps": self.step, "out_dir": self.out_dir,
+                  "finished": run["failed"] is None and not run["interrupted"] and self.step >= self.cfg.steps}
+        if run["interrupted"]:
+            result["interrupted"] = {"checkpoint_step": self.checkpoint_step, "took_over": run["took_over"]}
+        if run["failed"] is not None:
+            result["refused"] = run["failed"]
+        elif result["finished"] and self.rank == 0:
             why = self.export_refusal(v)
             if why:
                 result["refused"] = why
                 log.error("no artefact exported: %s", why)
             else:
                 result["artefact"] = self.export()
-        self.tb.close()
         return result
 
     def export_refusal(self, v: dict) -> Optional[str]:
@@ -411,5 +546,11 @@ class Trainer:
             art = Artefact(policy=t.policy, period_steps=t.period_steps, feature_scales=t.scales, **common)
         else:
             art = Artefact(gains=t.gains().detach().double().cpu(), period_steps=getattr(t, "period_steps", 10), **common)
-        art.save(path)
+        try:
+            art.save(path)
+        except RuntimeError as e:  # torch.save streaming into a file that cannot take it (disk full)
+            if not any(w in str(e) for w in ("inline_container", "PytorchStreamWriter", "file write failed")):
+                raise
+            raise OSError(errno.EIO, f"torch.save could not write it ({str(e).strip().splitlines()[0][:120]})",
+                          path) from None
         return path
