@@ -7,6 +7,7 @@ defaults:
   - optimizer: adam
   - trainer: default
   - logger: tensorboard
+  - inner_loop: none
   - _self_
   - experiment: null
 

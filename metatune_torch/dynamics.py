@@ -26,7 +26,8 @@ like the evaluation plant's, exact SO(3) update), differentiated exactly by ``vj
     Ω⁺ = (Ω + dt J⁻¹ (τ + d_τ − Ω × JΩ)) / (1 + dt c_Ω / J)      (J diagonal, elementwise)
     R⁺ = R exp(dt Ω⁺^)                        (stays on SO(3) up to round-off)
     BUF⁺ = [measured_part(x), BUF slots 0..MAX_DELAY−2]   (the oldest slot is dropped)
-    PAR⁺ = PAR
+    PAR⁺ = PAR                                (PX4's rate-loop block too: this plant has none;
+                                              ``px4_rate_loop.PX4RatePlant`` wraps it with one)
 
 ``m, J, c_v, c_Ω, a, T_max`` are the state's PAR entries (``X_MASS`` ... ``X_TMAX``); the
 vehicle supplies only what is not randomised: the rotor geometry (``arm``, ``k =
@@ -118,14 +119,20 @@ def plant_parameters(vehicle: VehicleParams, dt: float, batch: int, *, mass=None
     if not motor_lag:
         a = torch.ones_like(a)
     w = _delay_weights(delay_steps, batch, dtype, device)
-    return torch.cat((m, J, c_v, c_W, a, tmax, w), dim=-1)
+    # PX4's rate loop (layout.X_PX4): no rate gain set yet, filter at rest (fill_delay_line
+    # puts it on the body rate); only px4_rate_loop.PX4RatePlant moves these entries
+    px4 = torch.zeros(batch, L.X_PX4_DIM, dtype=dtype, device=device)
+    return torch.cat((m, J, c_v, c_W, a, tmax, w, px4), dim=-1)
 
 
 def fill_delay_line(x: torch.Tensor) -> torch.Tensor:
-    """A copy of the plant state ``x`` (B,95) with every delay-line slot set to its own
-    measured part: the past of a plant that has sat still, which is what a fresh start has."""
+    """A copy of the plant state ``x`` (B,108) with every delay-line slot set to its own
+    measured part, and PX4's gyro filter (``layout.X_GYRO_*``) at rest on the body rate: the
+    past of a plant that has sat still, which is what a fresh start has."""
     x = x.clone()
     x[:, L.X_BUF] = measured_part(x).repeat(1, L.MAX_DELAY)
+    W = x[:, L.X_W]
+    x[:, L.X_GYRO_F], x[:, L.X_GYRO_S1], x[:, L.X_GYRO_S2] = W, W, W
     return x
 
 
@@ -139,7 +146,7 @@ def _check_state(x: torch.Tensor, u: torch.Tensor, d: torch.Tensor):
 # -- the plant -------------------------------------------------------------------------------
 
 class QuadrotorDynamics:
-    """Plant role: ``step(x, u, d) -> x⁺`` with shapes ``(B,95), (B,4), (B,6) -> (B,95)``.
+    """Plant role: ``step(x, u, d) -> x⁺`` with shapes ``(B,108), (B,4), (B,6) -> (B,108)``.
 
     ``u`` is the commanded wrench ``[f N, τ N·m body FRD]``, ``d = [d_f N world NED, d_τ N·m
     body FRD]``. The physical parameters are the state's (per task); ``motor_lag`` only sets
@@ -196,7 +203,7 @@ class QuadrotorDynamics:
     def vjp(self, x: torch.Tensor, u: torch.Tensor, d: torch.Tensor, g_out: torch.Tensor):
         """Transposed Jacobian of :meth:`step`: ``(gx, gu, gd)`` given ``g_out = dL/dx⁺``.
 
-        Shapes ``(B,95), (B,4), (B,6), (B,95) -> (B,95), (B,4), (B,6)``; every gradient uses
+        Shapes ``(B,108), (B,4), (B,6), (B,108) -> (B,108), (B,4), (B,6)``; every gradient uses
         the layout (and hence the frames) of the quantity it is taken with respect to, in
         units of ``L`` per unit of that quantity. ``gx`` includes the delay line and the PAR
         block (mass, inertia, drag, damping, lag, t_max through the mixer; the delay
@@ -263,7 +270,8 @@ class QuadrotorDynamics:
         g_shift = torch.cat((g_buf[:, L.Y_DIM:], g_buf.new_zeros(g_buf.shape[0], L.Y_DIM)), dim=-1)
 
         # PAR⁺ = PAR, plus what each parameter did in the step
-        g_par = torch.cat((g_m, g_J, g_cv, g_cW, g_a, g_tmax, x.new_zeros(x.shape[0], L.MAX_DELAY + 1)), dim=-1)
+        g_par = torch.cat((g_m, g_J, g_cv, g_cW, g_a, g_tmax,
+                           x.new_zeros(x.shape[0], L.MAX_DELAY + 1 + L.X_PX4_DIM)), dim=-1)
         g_par = g_par + g_out[:, L.X_PAR]
         gx = torch.cat((gp + g0[:, L.Y_P], gv_bar, gR, gW + g0[:, L.Y_W], gU, g_shift, g_par), dim=-1)
         gd = torch.cat(((dt / m) * gv_bar, h), dim=-1)

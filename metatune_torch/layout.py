@@ -5,10 +5,11 @@ these slices name the parts. Frames and units (DESIGN.md §3): world frame NED
 (z down, gravity ``+g e3``), body frame FRD, SI units. Rotation matrices are stored
 row-major, ``R.reshape(B, 9)``; ``R`` maps body to world coordinates.
 
-Plant state ``x`` (95): the rigid body, the actuators, a measurement delay line and the
+Plant state ``x`` (108): the rigid body, the actuators, a measurement delay line, the
 plant's own physical parameters (constant in time, one set per task: domain randomisation
 needs per-task plants, and carrying them as constant states gives their gradient, i.e.
-system identification, from the same adjoint sweep)
+system identification, from the same adjoint sweep) and the state of PX4's rate loop (used
+only by ``px4_rate_loop.PX4RatePlant``; every other plant carries it through unchanged)
     p    [0:3]   position, world NED, m
     v    [3:6]   velocity, world NED, m/s
     R    [6:15]  attitude, body FRD -> world NED, row-major
@@ -19,7 +20,8 @@ system identification, from the same adjoint sweep)
     BUF  [22:82] delay line of ``MAX_DELAY`` slots; slot i (``X_BUF_SLOT(i)``, 15 each)
                  holds the measured part (p, R, W, in ``y``'s layout) of the body state
                  i + 1 control steps before this one
-    PAR  [82:95] plant parameters, per task, constant:
+    PAR  [82:108] per-task block, built by ``dynamics.plant_parameters`` (so a task's
+                 initial state is ``[body, U, BUF, PAR]`` whatever PAR holds):
         mass      [82]     kg
         inertia   [83:86]  (Jxx, Jyy, Jzz) kg·m²
         drag      [86]     linear translational drag c_v, N/(m/s) (force −c_v v, world)
@@ -28,6 +30,13 @@ system identification, from the same adjoint sweep)
         t_max     [89]     maximum thrust per rotor, N
         delay_w   [90:95]  weights of delays 0..MAX_DELAY steps (sum 1; one-hot for an
                            integer latency): y measures Σ_i w_i (state i steps ago)
+      PX4  [95:108] PX4's rate loop (``px4_rate_loop.py``); constant outside PX4RatePlant:
+        rate_gain [95:98]  K = S∘P_rate, N·m/(rad/s), body FRD: the rate P gain PX4 holds
+                           (set from the first step's k_Ω, then held; 0 before)
+        rate_set  [98]     1 once K is set (0 in a task's initial state)
+        gyro_f    [99:102] PX4's low-passed gyro Ω_f, rad/s, body FRD (its filter's output)
+        gyro_s1   [102:105], gyro_s2 [105:108]  the filter's two delay elements (scaled to
+                           rad/s: both equal Ω_f at rest), rad/s
 
 Observer state ``xh`` (28)
     p, v, d_f (world, N), R, W, d_tau (body, N·m), U (4: the estimated actuated wrench
@@ -58,8 +67,9 @@ from __future__ import annotations
 MAX_DELAY = 4  # control steps the delay line holds (20 ms at the default 5 ms)
 U_DIM, Y_DIM, NOISE_DIM, DIST_DIM, REF_DIM, GAIN_DIM = 4, 15, 9, 6, 25, 18
 X_BODY_DIM = 18
-X_PAR_DIM = 8 + MAX_DELAY + 1
-X_DIM = X_BODY_DIM + U_DIM + MAX_DELAY * Y_DIM + X_PAR_DIM   # 95
+X_PX4_DIM = 13
+X_PAR_DIM = 8 + MAX_DELAY + 1 + X_PX4_DIM
+X_DIM = X_BODY_DIM + U_DIM + MAX_DELAY * Y_DIM + X_PAR_DIM   # 108
 XH_DIM = 28
 
 # plant state
@@ -69,7 +79,13 @@ X_PAR = slice(X_BUF.stop, X_DIM)
 _p = X_PAR.start
 X_MASS, X_INERTIA, X_DRAG, X_ANGDAMP, X_LAG, X_TMAX, X_DELAY_W = (
     slice(_p, _p + 1), slice(_p + 1, _p + 4), slice(_p + 4, _p + 5), slice(_p + 5, _p + 6),
-    slice(_p + 6, _p + 7), slice(_p + 7, _p + 8), slice(_p + 8, X_DIM))
+    slice(_p + 6, _p + 7), slice(_p + 7, _p + 8), slice(_p + 8, _p + 9 + MAX_DELAY))
+# PX4's rate loop (px4_rate_loop.py), the tail of PAR
+X_PX4 = slice(X_DELAY_W.stop, X_DIM)
+_q = X_PX4.start
+X_RATE_GAIN, X_RATE_SET, X_GYRO_F, X_GYRO_S1, X_GYRO_S2 = (
+    slice(_q, _q + 3), slice(_q + 3, _q + 4), slice(_q + 4, _q + 7), slice(_q + 7, _q + 10), slice(_q + 10, _q + 13))
+assert X_GYRO_S2.stop == X_DIM
 
 
 def X_BUF_SLOT(i: int) -> slice:

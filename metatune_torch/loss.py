@@ -126,7 +126,7 @@ class TrackingLoss:
     def vjp(self, x, xh, u, r, d, g_out):
         """Transposed Jacobian of :meth:`step`: ``(g_x, g_xh, g_u, g_r, g_d)`` given ``g_out = dL/dℓ``.
 
-        Shapes ``(B,95), (B,28), (B,4), (B,25), (B,6), (B,) -> (B,95), (B,28), (B,4), (B,25),
+        Shapes ``(B,108), (B,28), (B,4), (B,25), (B,6), (B,) -> (B,108), (B,28), (B,4), (B,25),
         (B,6)``; each gradient uses the layout, frames and units of its input (``L`` per unit
         of it), rotation matrices w.r.t. their 9 raw entries (ambient), matching autograd.
         ``a_d``, ``yaw``, ``dW_d``, the delay line, lag, ``t_max``, delay weights and the

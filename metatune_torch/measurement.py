@@ -68,12 +68,12 @@ def _delay_entries(x: torch.Tensor) -> torch.Tensor:
 
 
 def delayed_part(x: torch.Tensor) -> torch.Tensor:
-    """``z = Σ_i w_i (measured part i steps ago)`` of a plant state ``x`` (B,95) ``-> (B,15)``."""
+    """``z = Σ_i w_i (measured part i steps ago)`` of a plant state ``x`` (B,108) ``-> (B,15)``."""
     return (x[:, L.X_DELAY_W, None] * _delay_entries(x)).sum(1)
 
 
 def delayed_part_vjp(x: torch.Tensor, g_z: torch.Tensor) -> torch.Tensor:
-    """Transposed Jacobian of :func:`delayed_part`: ``dL/dx`` (B,95) given ``g_z`` (B,15),
+    """Transposed Jacobian of :func:`delayed_part`: ``dL/dx`` (B,108) given ``g_z`` (B,15),
     including the delay line (slot i−1 gets ``w_i g_z``) and the weights (``<g_z, entry_i>``)."""
     w = x[:, L.X_DELAY_W]
     g_w = (_delay_entries(x) * g_z[:, None]).sum(-1)
@@ -91,7 +91,7 @@ def measure_state(x: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
 
 
 class NoisyMeasurement:
-    """Measurement role: ``step(x, n) -> y``, ``(B,95), (B,9) -> (B,15)``.
+    """Measurement role: ``step(x, n) -> y``, ``(B,108), (B,9) -> (B,15)``.
 
     ``x`` may also be a bare rigid-body state ``(B,18)``: then it is measured as it is
     (:func:`measure_state`, no delay line).
@@ -112,7 +112,7 @@ class NoisyMeasurement:
     def vjp(self, x: torch.Tensor, n: torch.Tensor, g_out: torch.Tensor):
         """Transposed Jacobian of :meth:`step`: ``(gx, gn)`` given ``g_out = dL/dy``.
 
-        Shapes ``(B,95), (B,9), (B,15) -> (B,95), (B,9)`` (or ``(B,18)`` for a bare rigid
+        Shapes ``(B,108), (B,9), (B,15) -> (B,108), (B,9)`` (or ``(B,18)`` for a bare rigid
         body), in the layouts of ``x`` and ``n`` (``layout.py``); ``dL/dR`` is w.r.t. the 9 raw
         matrix entries, ``dL/dn_R`` w.r.t. the rotation vector (rad). The velocity, the
         actuated wrench and the physical parameters are not measured (zero gradient); the

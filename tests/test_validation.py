@@ -54,7 +54,7 @@ def test_nan_in_reference():
 
 
 @pytest.mark.parametrize("name,bad,match", [
-    ("x0", lambda t: t[:, :17], r"x0 must have shape \(2, 95\)"),
+    ("x0", lambda t: t[:, :17], r"x0 must have shape \(2, 108\)"),
     ("dist", lambda t: t[:, :-1], r"dist must have shape \(2, 10, 6\)"),
     ("noise", lambda t: t[:, :-1], r"noise must have shape \(2, 11, 9\)"),
 ])

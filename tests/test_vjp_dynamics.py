@@ -202,8 +202,11 @@ def test_fill_delay_line_copies_and_fills_every_slot():
     y = fill_delay_line(x)
     assert not torch.equal(x[:, L.X_BUF], y[:, L.X_BUF])  # x itself untouched
     torch.testing.assert_close(y[:, L.X_BUF], measured_part(x).repeat(1, L.MAX_DELAY), rtol=0, atol=0)
-    assert torch.equal(torch.cat((y[:, :L.X_BUF.start], y[:, L.X_PAR]), -1),
-                       torch.cat((x[:, :L.X_BUF.start], x[:, L.X_PAR]), -1))
+    assert torch.equal(torch.cat((y[:, :L.X_BUF.start], y[:, L.X_PAR.start:L.X_GYRO_F.start]), -1),
+                       torch.cat((x[:, :L.X_BUF.start], x[:, L.X_PAR.start:L.X_GYRO_F.start]), -1))
+    # PX4's gyro filter (px4_rate_loop) at rest on the body rate, like the delay line
+    for sl in (L.X_GYRO_F, L.X_GYRO_S1, L.X_GYRO_S2):
+        assert torch.equal(y[:, sl], x[:, L.X_W])
 
 
 def test_each_task_flies_its_own_parameters():

@@ -102,7 +102,7 @@ def test_measurement_vjp_of_a_bare_rigid_body():
     gx, _ = meas.vjp(body, n, torch.randn(B, 15, dtype=DT))
     assert gx.shape == body.shape and (gx[:, L.X_V] == 0).all()
     check_vjp(meas.step, meas.vjp, [body, n], gradcheck=False)
-    with pytest.raises(ValueError, match="95"):
+    with pytest.raises(ValueError, match=str(L.X_DIM)):
         meas.step(torch.zeros(B, 22, dtype=DT), n)
 
 

@@ -1,0 +1,20 @@
+# @package _global_
+# MetaTune for flights on PX4 (rates mode): the policy on the training model with PX4's rate
+# loop (inner_loop=px4, see experiment=px4_fixed); start it from the px4_fixed artefact with
+# policy.init_from=<px4_fixed run>/artefact.pt. PX4 holds the rate gain set from the policy's
+# first k_Ω for the whole flight (the bridge streams no gains in rates mode), and so does the model.
+defaults:
+  - override /task: quick
+  - override /inner_loop: px4
+mode: metatune
+gain_bounds: null
+trainer:
+  steps: 300
+  batch: 32
+  val_every: 50
+  val_batch: 32
+  checkpoint_every: 50
+  figures_every: 300
+  path: compiled
+optimizer:
+  lr: 1.0e-3
