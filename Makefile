@@ -15,7 +15,7 @@ TORCH  ?= torch==2.13.0
 # TORCH_INDEX= (empty): pip's configuration alone.
 TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
 
-.PHONY: install test train paper clean
+.PHONY: install test train paper clean hil
 
 $(VENV)/.installed: setup.py
 	$(PYTHON) -m venv $(VENV)
@@ -53,6 +53,18 @@ paper: install
 		hydra.run.dir=$(PAPER)/policy
 	$(PY) evaluate.py baseline=$(PAPER)/baseline/artefact.pt policy=$(PAPER)/policy/artefact.pt \
 		hydra.run.dir=$(PAPER)/eval
+
+# Table II on PX4 SITL: the baseline and the policy trained with PX4's rate loop in the model
+# (experiment=px4_fixed / px4), then baseline, policy and PX4's stock controller on the full grid
+# (python -m px4_bridge.hil; builds and starts the SITL, stops it at the end). PX4=<v1.16 checkout>
+HIL ?= outputs/px4
+hil: install
+	@test -n "$(PX4)" || { echo "make hil needs PX4=<PX4-Autopilot v1.16 checkout> (python -m px4_bridge.sitl checkout)"; exit 2; }
+	$(PY) train.py experiment=px4_fixed trainer.overwrite=true hydra.run.dir=$(HIL)/baseline
+	$(PY) train.py experiment=px4 trainer.overwrite=true policy.init_from=$(HIL)/baseline/artefact.pt \
+		hydra.run.dir=$(HIL)/policy
+	$(PY) -m px4_bridge.hil --px4 $(PX4) --baseline $(HIL)/baseline/artefact.pt \
+		--policy $(HIL)/policy/artefact.pt --logs $(HIL)/hil/logs --out $(HIL)/hil
 
 clean:
 	rm -rf $(VENV) outputs multirun
