@@ -52,9 +52,10 @@ backend:
   mocap_noise_pos: 0.002          # m per axis (1 sigma), state_source=mocap
   mocap_noise_att: 0.0035         # rad per axis (1 sigma)
   mocap_delay_ms: 6.0             # EKF2_EV_DELAY: the mocap sample's age on arrival at PX4
-  ekf2_acc_noise: 1.0             # EKF2_ACC_NOISE with state_source=mocap (m/s^2; SIH's accelerometer is
-                                  # 0.5/1.7/1.4 per sample, PX4 assumes 0.35); 0: leave PX4's value
-  ekf2_gyr_noise: 0.1             # EKF2_GYR_NOISE (rad/s; SIH's gyro 0.14/0.07/0.03, PX4 assumes 0.015)
+  ekf2_acc_noise: 0.0             # EKF2_ACC_NOISE with state_source=mocap (m/s^2), 0: leave PX4's (0.35);
+                                  # SIH's accelerometer is 0.5/1.7/1.4 per sample (1.0 and 0.1 below changed
+                                  # the estimate-truth gap on SITL only from 4.6 to 4.3 cm RMS)
+  ekf2_gyr_noise: 0.0             # EKF2_GYR_NOISE (rad/s), 0: PX4's (0.015); SIH's gyro 0.14/0.07/0.03
   originals_file: null            # where the MC_* originals are kept (null: <run dir>/px4_params_original.json);
                                   # after a kill -9: python -m px4_bridge.restore <that file>
   crash:

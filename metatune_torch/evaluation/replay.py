@@ -157,6 +157,38 @@ def replay(log: Union[str, dict], px4: Optional[PX4RateLoop] = None, vehicle: Ve
                         ratio=model / flown_rmse, u0_gap=u0_gap, rollout=ro, ticks=N)
 
 
+def plot_replay(res: ReplayResult, log: dict, path: str, title: str = "") -> str:
+    """One PNG: per replayed task, the position error norm (m) vs time of the flight PX4 flew
+    (against its truth, and its estimate) and of the model's replay, each with its RMSE."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.asarray(log["t"], dtype=np.float64)
+    ref = np.asarray(log["pos_ref"], dtype=np.float64)[list(res.index)]
+    pos = np.asarray(log["pos"], dtype=np.float64)[list(res.index)]
+    est = np.asarray(log.get("pos_est", log["pos"]), dtype=np.float64)[list(res.index)]
+    model = res.rollout.x[:, :-1, L.X_P].detach().numpy()
+    n = len(res.index)
+    fig, axes = plt.subplots(n, 1, sharex=True, figsize=(7, 1.9 * n + 0.6), squeeze=False)
+    for b, ax in enumerate(axes[:, 0]):
+        for p, style, name, r in ((pos, "-", "PX4 (truth)", res.rmse_px4[b]),
+                                  (est, ":", "PX4 (its estimate)", res.rmse_px4_est[b]),
+                                  (model, "--", "model replay", res.rmse_model[b])):
+            ax.plot(t, np.linalg.norm(p[b] - ref[b], axis=-1), style, lw=1.1, label=f"{name}, RMSE {float(r):.3f} m")
+        ax.set_ylabel("|e| [m]")
+        ax.set_title(f"{res.cells[b]}: model / PX4 = {float(res.ratio[b]):.2f}", fontsize=8)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper right")
+    axes[-1, 0].set_xlabel("t [s]")
+    if title:
+        fig.suptitle(title, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
 def main(argv=None) -> int:
     """``python -m metatune_torch.evaluation.replay LOG.npz [...]``: one line per log,
     ``replay: log=<file> tasks=<n> rmse_model=<m> rmse_px4=<m> ratio=<x>`` (means over its tasks),
@@ -171,6 +203,8 @@ def main(argv=None) -> int:
     ap.add_argument("logs", nargs="+", help="flight logs (.npz) from benchmarks/px4_vs_stock.py --logs")
     ap.add_argument("--no-rate-loop", action="store_true", help="the model without PX4's rate loop")
     ap.add_argument("--seed", type=int, default=0, help="sensor noise and PX4 delay/gyro-noise draws")
+    ap.add_argument("--plot", metavar="DIR", help="write <DIR>/replay_<log name>.png per log: error vs time of "
+                    "PX4's flight and of the model's replay, per task")
     args = ap.parse_args(argv)
     px4 = None if args.no_rate_loop else PX4RateLoop()
     for path in args.logs:
@@ -183,6 +217,18 @@ def main(argv=None) -> int:
             "replay: log=%s tasks=%d rate_loop=%s rmse_model=%.4f rmse_px4=%.4f ratio=%.3f", path, len(res.cells),
             "off" if px4 is None else "on", float(res.rmse_model.mean()), float(res.rmse_px4.mean()),
             float(res.ratio.mean()))
+        for b, c in enumerate(res.cells):
+            logging.getLogger(__name__).info("replay:   %s rmse_model=%.4f rmse_px4=%.4f rmse_px4_est=%.4f ratio=%.3f",
+                                             c, float(res.rmse_model[b]), float(res.rmse_px4[b]),
+                                             float(res.rmse_px4_est[b]), float(res.ratio[b]))
+        if args.plot:
+            import os
+            os.makedirs(args.plot, exist_ok=True)
+            name = os.path.splitext(os.path.basename(path))[0]
+            out = plot_replay(res, load_flight_log(path), os.path.join(args.plot, f"replay_{name}.png"),
+                              f"{path}: the training model ({'with' if px4 else 'without'} PX4's rate loop) "
+                              "replaying a logged PX4 flight")
+            logging.getLogger(__name__).info("replay: figure %s", out)
     return 0
 
 
