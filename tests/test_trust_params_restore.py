@@ -420,6 +420,40 @@ def test_evaluate_cli_gives_back_a_parameter_whose_confirmation_was_lost(tmp_pat
     assert "dropped to the companion PARAM_VALUE param_id=MC_ROLLRATE_P (rule 1 of 1)" in err
 
 
+def test_evaluate_cli_exits_1_when_a_parameter_will_not_go_back(tmp_path):
+    """``evaluate.py backend=px4`` against a peer process that drops every PARAM_SET of
+    MC_ROLLRATE_I after the first (the bridge's own write lands, none of the restore's): the
+    restore reads it back, finds it not at its original, logs it with both values, keeps exactly
+    it in the originals file, and evaluate exits 1 naming it, although every flight flew."""
+    scale = calibrated_time_scale()
+    port, proc = peer_process("--rate", "125", "--time-scale", str(scale), "--boot-delay", "0.3", "--duration", "300",
+                              "--drop", "in,PARAM_SET,skip=1,count=100000,param_id=MC_ROLLRATE_I",
+                              *[a for k, v in FAST.items() for a in ("--param", f"{k}={v}")])
+    run = tmp_path / "run"
+    try:
+        r = subprocess.run(
+            [sys.executable, "evaluate.py", "backend=px4", f"px4.url=udpin:127.0.0.1:{port}",
+             f"backend.time_scale={scale}", f"backend.connect_timeout={40.0 * scale}", "backend.param_retries=1",
+             "backend.param_timeout=0.5", "backend.param_rate_hz=100", "backend.settle_s=0.2",
+             "backend.max_late_fraction=2.0", "backend.telemetry_timeout=1.0",
+             "backend.truth_rate_hz=0", "grid.speeds=[1.0]", "grid.wind_levels=[0]", "grid.kinds=[circle_2d]",
+             "grid.seeds=[0]", "grid.duration=0.5", "grid.cells_per_batch=1", "dt=0.01", "plots=false",
+             "progress=false", f"hydra.run.dir={run}"],
+            cwd=ROOT, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr[-3000:]
+        assert "MC_ROLLRATE_I NOT back: the vehicle has 0, its original is 0.2" in r.stderr, r.stderr[-3000:]
+        errors = [line for line in r.stderr.splitlines() if "][ERROR]" in line]
+        assert "parameters not back on the vehicle: MC_ROLLRATE_I (original 0.2)" in errors[-1], errors
+        kept = read_originals(str(run / "px4_params_original.json"))["params"]
+        assert kept == {"MC_ROLLRATE_I": pytest.approx(0.2)}, kept
+    finally:
+        alive = proc.poll() is None
+        stop_process(proc)
+        err = proc.stderr.read()
+    assert alive, err[-2000:]
+    assert "dropped from the companion PARAM_SET param_id=MC_ROLLRATE_I" in err, err[-2000:]
+
+
 # -- 14: the originals file belongs to one vehicle ---------------------------------------------------------
 def _write_file(path, params, **ident):
     data = {"format": "px4-bridge-originals/2", "url": None, **PEER_ID, "uid": None, **ident, "params": params}
