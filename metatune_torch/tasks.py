@@ -198,7 +198,7 @@ def make_tasks(kinds: Sequence[str], speeds, winds: Sequence[WindProfile], n_ste
                noise: SensorNoise = SensorNoise(), seed: int = 0, dtype=torch.float64, device=None,
                min_snap_waypoints: int = 5, size: float = 2.0, altitude: float = 2.0,
                vehicle: VehicleParams = SIH_QUADX, randomise: "DomainRandomisation" = None,
-               flyable: Optional[ReachLimits] = FLYABLE) -> TaskBatch:
+               flyable: Optional[ReachLimits] = FLYABLE, heading_deg: float = 0.0) -> TaskBatch:
     """Build the tasks ``kinds[i]`` at ``speeds[i]`` (m/s) in wind ``winds[i]``, deterministically
     from ``seed``. The training plant of each task is ``vehicle`` with parameters drawn by
     ``randomise`` (None: the vehicle itself, one step of latency); the flight starts on the
@@ -208,7 +208,9 @@ def make_tasks(kinds: Sequence[str], speeds, winds: Sequence[WindProfile], n_ste
     :data:`FLYABLE`) it grows, shape and mean speed kept, to the smallest size whose reference
     asks at most ``flyable`` of the nominal ``vehicle`` (``reach.flyable_sizes``; a speed that
     no size makes flyable is a ``ValueError``); None: the nominal size. ``min_snap`` keeps
-    ``size``. The sizes flown are ``TaskBatch.sizes``."""
+    ``size``. The sizes flown are ``TaskBatch.sizes``. ``heading_deg`` turns every reference
+    (path and yaw) about the world's vertical axis by that angle (deg, NED: positive from north
+    towards east), the wind and the plants unchanged: the same tasks seen from another heading."""
     B = len(kinds)
     speeds = torch.as_tensor(speeds, dtype=torch.float64).reshape(-1)
     if speeds.numel() == 1:
@@ -239,6 +241,8 @@ def make_tasks(kinds: Sequence[str], speeds, winds: Sequence[WindProfile], n_ste
     traj = _cat_samples(parts)
     traj = TrajectorySamples(*(getattr(traj, n)[inv] for n in ("pos", "vel", "acc", "jerk", "snap", "yaw",
                                                                  "yaw_rate", "yaw_acc", "coeffs")))
+    if heading_deg:
+        traj = _turned(traj, math.radians(float(heading_deg)))
     ref = flat_reference(traj, vehicle.gravity)
     rnd = DomainRandomisation.nominal(vehicle) if randomise is None else randomise
     par, noise_scale = rnd.sample(B, vehicle, dt, gen)
@@ -249,6 +253,15 @@ def make_tasks(kinds: Sequence[str], speeds, winds: Sequence[WindProfile], n_ste
     return TaskBatch(ref=mv(ref), dist=mv(dist), noise=mv(n), x0=mv(x0), xh0=mv(xh0),
                      task_features=mv(taylor_features(traj)), kinds=tuple(kinds), speeds=speeds.to(device=device),
                      wind=tuple(winds), seed=int(seed), dt=dt, sizes=sizes.to(device=device))
+
+
+def _turned(traj: TrajectorySamples, psi: float) -> TrajectorySamples:
+    """``traj`` turned by ``psi`` rad about the world's vertical (z, NED) axis through the origin."""
+    c, s = math.cos(psi), math.sin(psi)
+    rz = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=traj.pos.dtype)
+    turn = lambda v: v @ rz.T  # noqa: E731
+    return TrajectorySamples(turn(traj.pos), turn(traj.vel), turn(traj.acc), turn(traj.jerk), turn(traj.snap),
+                             traj.yaw + psi, traj.yaw_rate, traj.yaw_acc, traj.coeffs)
 
 
 def _random_min_snap(speeds, n_steps, dt, gen, M, size, altitude) -> TrajectorySamples:
@@ -290,9 +303,12 @@ class TaskDistribution:
     noise: SensorNoise = field(default_factory=SensorNoise)
     randomise: Optional[DomainRandomisation] = field(default_factory=DomainRandomisation)
     flyable: Optional[ReachLimits] = None
+    heading_deg: float = 0.0   # deg: every task's path and yaw turned about the vertical (make_tasks)
 
     def __post_init__(self):
         object.__setattr__(self, "kinds", tuple(self.kinds))
+        if not (isinstance(self.heading_deg, (int, float)) and -360.0 <= float(self.heading_deg) <= 360.0):
+            raise ValueError(f"task.heading_deg must be a number of degrees in [-360, 360], got {self.heading_deg!r}")
         if not self.kinds:
             raise ValueError("task.kinds must name at least one kind")
         for k in self.kinds:
@@ -334,4 +350,4 @@ class TaskDistribution:
                              gust_force=self.gust_force, gust_torque=self.gust_torque) for a, b in u.tolist()]
         return make_tasks(kinds, speeds, winds, self.n_steps, self.dt, self.noise, seed=seed * 7919 + 1,
                           dtype=dtype, device=device, vehicle=vehicle, randomise=self.randomise,
-                          flyable=self.flyable)
+                          flyable=self.flyable, heading_deg=self.heading_deg)

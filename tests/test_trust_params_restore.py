@@ -376,6 +376,19 @@ def test_the_backend_restores_a_parameter_whose_confirmation_was_lost(pair, tmp_
         backend.link = None
 
 
+def _evaluate_one_cell(port, scale, run, *extra):
+    """``evaluate.py backend=px4`` on the peer process at ``port``: one 0.5 s circle per method."""
+    return subprocess.run(
+        [sys.executable, "evaluate.py", "backend=px4", f"px4.url=udpin:127.0.0.1:{port}",
+         f"backend.time_scale={scale}", f"backend.connect_timeout={40.0 * scale}", *extra,
+         "backend.param_timeout=0.5", "backend.param_rate_hz=100", "backend.settle_s=0.2",
+         "backend.max_late_fraction=2.0", "backend.telemetry_timeout=1.0",
+         "backend.truth_rate_hz=0", "grid.speeds=[1.0]", "grid.wind_levels=[0]", "grid.kinds=[circle_2d]",
+         "grid.seeds=[0]", "grid.duration=0.5", "grid.cells_per_batch=1", "dt=0.01", "plots=false",
+         "progress=false", f"hydra.run.dir={run}"],
+        cwd=ROOT, capture_output=True, text=True, timeout=600)
+
+
 def test_evaluate_cli_gives_back_a_parameter_whose_confirmation_was_lost(tmp_path):
     """``evaluate.py backend=px4`` against a peer process that drops exactly the PARAM_VALUE
     confirming the baseline's MC_ROLLRATE_P (param_retries 0, so nothing resends it): the
@@ -388,15 +401,7 @@ def test_evaluate_cli_gives_back_a_parameter_whose_confirmation_was_lost(tmp_pat
                               *[a for k, v in FAST.items() for a in ("--param", f"{k}={v}")])
     run = tmp_path / "run"
     try:
-        r = subprocess.run(
-            [sys.executable, "evaluate.py", "backend=px4", f"px4.url=udpin:127.0.0.1:{port}",
-             f"backend.time_scale={scale}", f"backend.connect_timeout={40.0 * scale}", "backend.param_retries=0",
-             "backend.param_timeout=0.5", "backend.param_rate_hz=100", "backend.settle_s=0.2",
-             "backend.max_late_fraction=2.0", "backend.telemetry_timeout=1.0",
-             "backend.truth_rate_hz=0", "grid.speeds=[1.0]", "grid.wind_levels=[0]", "grid.kinds=[circle_2d]",
-             "grid.seeds=[0]", "grid.duration=0.5", "grid.cells_per_batch=1", "dt=0.01", "plots=false",
-             "progress=false", f"hydra.run.dir={run}"],
-            cwd=ROOT, capture_output=True, text=True, timeout=600)
+        r = _evaluate_one_cell(port, scale, run, "backend.param_retries=0")
         errors = [line for line in r.stderr.splitlines() if "][ERROR]" in line]
         assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr[-3000:]
         assert len(errors) == 2 and "MC_ROLLRATE_P" in errors[0] and "no flight of baseline flew ok" in errors[1], errors
@@ -431,15 +436,7 @@ def test_evaluate_cli_exits_1_when_a_parameter_will_not_go_back(tmp_path):
                               *[a for k, v in FAST.items() for a in ("--param", f"{k}={v}")])
     run = tmp_path / "run"
     try:
-        r = subprocess.run(
-            [sys.executable, "evaluate.py", "backend=px4", f"px4.url=udpin:127.0.0.1:{port}",
-             f"backend.time_scale={scale}", f"backend.connect_timeout={40.0 * scale}", "backend.param_retries=1",
-             "backend.param_timeout=0.5", "backend.param_rate_hz=100", "backend.settle_s=0.2",
-             "backend.max_late_fraction=2.0", "backend.telemetry_timeout=1.0",
-             "backend.truth_rate_hz=0", "grid.speeds=[1.0]", "grid.wind_levels=[0]", "grid.kinds=[circle_2d]",
-             "grid.seeds=[0]", "grid.duration=0.5", "grid.cells_per_batch=1", "dt=0.01", "plots=false",
-             "progress=false", f"hydra.run.dir={run}"],
-            cwd=ROOT, capture_output=True, text=True, timeout=600)
+        r = _evaluate_one_cell(port, scale, run, "backend.param_retries=1")
         assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr[-3000:]
         assert "MC_ROLLRATE_I NOT back: the vehicle has 0, its original is 0.2" in r.stderr, r.stderr[-3000:]
         errors = [line for line in r.stderr.splitlines() if "][ERROR]" in line]

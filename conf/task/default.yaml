@@ -8,6 +8,7 @@ gusts: 1               # 1-cos gusts per task
 gust_force: 1.0        # N, peak
 gust_torque: 0.02      # N m, peak
 duration: 5.0          # s of flight per task
+heading_deg: 0.0       # deg: every path and its yaw turned about the vertical (north -> east)
 dt: ${dt}
 noise:                 # sensor noise std
   pos: 0.005           # m
