@@ -47,8 +47,8 @@ class FlightEnvironment:
                                                  "noise_pos_m": cfg.mocap_noise_pos,
                                                  "noise_att_rad": cfg.mocap_noise_att,
                                                  "ekf2_ev_delay_ms": cfg.mocap_delay_ms,
-                                                 "ekf2_acc_noise": cfg.ekf2_acc_noise,
-                                                 "ekf2_gyr_noise": cfg.ekf2_gyr_noise}}
+                                                 "ekf2_tau_pos": cfg.ekf2_tau_pos,
+                                                 "ekf2_tau_vel": cfg.ekf2_tau_vel}}
 
     def stop(self):
         """After landing and the parameters' restore (EKF2 flew on the mocap until GPS came back)."""
@@ -70,8 +70,8 @@ def prepare(link, params, cfg, tasks, truth: bool, seed: int = 0) -> FlightEnvir
                                "sends no HIL_STATE_QUATERNION (not SIH?)")
         env.mocap = MocapSource(link, cfg.mocap_noise_pos, cfg.mocap_noise_att, seed=seed,
                                 reset_counter=2 * seed).start()
-        env.owned = ekf2_params(cfg.mocap_delay_ms, cfg.mocap_noise_pos, cfg.mocap_noise_att, cfg.ekf2_acc_noise,
-                                cfg.ekf2_gyr_noise)
+        env.owned = ekf2_params(cfg.mocap_delay_ms, cfg.mocap_noise_pos, cfg.mocap_noise_att, cfg.ekf2_tau_pos,
+                                cfg.ekf2_tau_vel)
     return env
 
 

@@ -46,18 +46,20 @@ HGT_REF_VISION = 3            # EKF2_HGT_REF
 MAG_TYPE_NONE = 5             # EKF2_MAG_TYPE
 
 
-def ekf2_params(delay_ms: float, noise_pos: float, noise_att: float, acc_noise: float = 0.0,
-                gyr_noise: float = 0.0) -> Dict[str, float]:
-    """The EKF2 parameters that make the mocap stream its only position and yaw source;
-    ``acc_noise`` (m/s^2) / ``gyr_noise`` (rad/s): the IMU noise EKF2 assumes
-    (``EKF2_ACC_NOISE`` / ``EKF2_GYR_NOISE``; 0 leaves PX4's). With PX4's defaults (0.35, 0.015)
-    against SIH's sensors (0.5/1.7/1.4 m/s^2, 0.14/0.07/0.03 rad/s per sample) EKF2 trusts its
-    IMU over the mocap and its estimate wanders centimetres from the truth in flight."""
+def ekf2_params(delay_ms: float, noise_pos: float, noise_att: float, tau_pos: float = 0.0,
+                tau_vel: float = 0.0) -> Dict[str, float]:
+    """The EKF2 parameters that make the mocap stream its only position and yaw source, and
+    ``tau_pos`` / ``tau_vel`` (s) the time constants with which EKF2's published estimate follows
+    its fused state (``EKF2_TAU_POS`` / ``EKF2_TAU_VEL``; 0 leaves PX4's 0.25 s). The output
+    predictor integrates the IMU from the fusion horizon to now and is pulled to the fused state
+    with these: on SIH, whose accelerometer noise is 0.5/1.7/1.4 m/s^2 per sample, PX4's 0.25 s
+    left the estimate 2/4/3 cm (x/y/z RMS) from the truth in 2-3 m/s flight while the fused
+    state's vision innovations were 6-9 mm (ulog: estimator_innovations)."""
     if not 0.0 <= delay_ms <= 300.0:
         raise ValueError(f"backend.mocap_delay_ms must lie in [0, 300] ms (EKF2_EV_DELAY), got {delay_ms}")
-    for name, v, (lo, hi) in (("ekf2_acc_noise", acc_noise, (0.01, 1.0)), ("ekf2_gyr_noise", gyr_noise, (1e-4, 0.1))):
+    for name, v, (lo, hi) in (("ekf2_tau_pos", tau_pos, (0.1, 1.0)), ("ekf2_tau_vel", tau_vel, (0.01, 1.0))):
         if not (v == 0.0 or lo <= v <= hi):
-            raise ValueError(f"backend.{name} must be 0 (PX4's value) or lie in [{lo:g}, {hi:g}], got {v}")
+            raise ValueError(f"backend.{name} must be 0 (PX4's value) or lie in [{lo:g}, {hi:g}] s, got {v}")
     # the order is the order they are written: vision must be the height reference before vision
     # fusion starts (EKF2_EV_CTRL last), or EKF2 starts it with a height bias that it keeps
     # (ev_height_control.cpp) instead of resetting its height to the mocap's
@@ -67,10 +69,10 @@ def ekf2_params(delay_ms: float, noise_pos: float, noise_att: float, acc_noise: 
            "EKF2_RNG_CTRL": 0, "EKF2_MAG_TYPE": MAG_TYPE_NONE, "EKF2_EV_NOISE_MD": 1,
            # PX4's lower bounds: 0.01 m, 0.05 rad; a mocap's own noise is below them
            "EKF2_EVP_NOISE": max(0.01, 3.0 * noise_pos), "EKF2_EVA_NOISE": max(0.05, 3.0 * noise_att),
-           "EKF2_EV_DELAY": float(delay_ms), "EKF2_ACC_NOISE": float(acc_noise),
-           "EKF2_GYR_NOISE": float(gyr_noise), "EKF2_EV_CTRL": EV_CTRL_POS_YAW}
+           "EKF2_EV_DELAY": float(delay_ms), "EKF2_TAU_POS": float(tau_pos), "EKF2_TAU_VEL": float(tau_vel),
+           "EKF2_EV_CTRL": EV_CTRL_POS_YAW}
     assert tuple(out) == px4.MOCAP_PARAMS
-    return {k: v for k, v in out.items() if not (k in ("EKF2_ACC_NOISE", "EKF2_GYR_NOISE") and v == 0.0)}
+    return {k: v for k, v in out.items() if not (k in ("EKF2_TAU_POS", "EKF2_TAU_VEL") and v == 0.0)}
 
 
 class MocapSource:

@@ -104,11 +104,12 @@ class OffboardConfig:
     mocap_noise_pos: float = 0.002    # m, per axis (1 sigma), state_source "mocap"
     mocap_noise_att: float = 0.0035   # rad, per axis (1 sigma)
     mocap_delay_ms: float = 6.0       # EKF2_EV_DELAY: the mocap sample's age on arrival at PX4
-    ekf2_acc_noise: float = 0.0       # EKF2_ACC_NOISE (m/s^2) with the mocap source, 0: leave PX4's (0.35).
-                                      # SIH's accelerometer noise is 0.5/1.7/1.4 m/s^2 per sample; 1.0 (EKF2's
-                                      # maximum) with ekf2_gyr_noise 0.1 moved the in-flight estimate-truth
-                                      # gap on SITL only from 4.6 to 4.3 cm RMS (within flight-to-flight scatter)
-    ekf2_gyr_noise: float = 0.0       # EKF2_GYR_NOISE (rad/s), 0: PX4's (0.015); SIH's gyro 0.14/0.07/0.03
+    ekf2_tau_pos: float = 0.1         # EKF2_TAU_POS (s) with the mocap source; 0: leave PX4's (0.25). EKF2's
+                                      # output predictor integrates the IMU ahead of its fusion horizon and
+                                      # pulls towards it with this time constant: at 0.25 s SIH's accelerometer
+                                      # noise (0.5/1.7/1.4 m/s^2 per axis) put the estimate 2/4/3 cm from the
+                                      # truth in flight while the fused state was within 6-9 mm of the mocap
+    ekf2_tau_vel: float = 0.1         # EKF2_TAU_VEL (s), the same filter's velocity time constant; 0: PX4's (0.25)
 
     def __post_init__(self):
         if self.mode not in setpoints.MODES:

@@ -112,10 +112,10 @@ PARAMS = {
     "EKF2_EVP_NOISE": ParamSpec(0.1, 0.01, None), "EKF2_EVA_NOISE": ParamSpec(0.1, 0.05, None),
     "EKF2_EV_DELAY": ParamSpec(0.0, 0.0, 300.0),  # ms
     "EKF2_RNG_CTRL": ParamSpec(1, 0, 2, is_int=True),  # range-finder height (SIH simulates one)
-    # the IMU noise EKF2 assumes (module.yaml): with the mocap source set to SIH's sensors
-    "EKF2_ACC_NOISE": ParamSpec(0.35, 0.01, 1.0), "EKF2_GYR_NOISE": ParamSpec(0.015, 0.0001, 0.1),
+    # EKF2's output predictor (module.yaml): how tightly the published estimate follows the fused state
+    "EKF2_TAU_POS": ParamSpec(0.25, 0.1, 1.0), "EKF2_TAU_VEL": ParamSpec(0.25, 0.0, 1.0),
 }
 # the EKF2 parameters the mocap state source owns (set, originals kept, restored like the gains)
 MOCAP_PARAMS = ("EKF2_HGT_REF", "EKF2_GPS_CTRL", "EKF2_BARO_CTRL", "EKF2_RNG_CTRL", "EKF2_MAG_TYPE",
-                "EKF2_EV_NOISE_MD", "EKF2_EVP_NOISE", "EKF2_EVA_NOISE", "EKF2_EV_DELAY", "EKF2_ACC_NOISE",
-                "EKF2_GYR_NOISE", "EKF2_EV_CTRL")
+                "EKF2_EV_NOISE_MD", "EKF2_EVP_NOISE", "EKF2_EVA_NOISE", "EKF2_EV_DELAY", "EKF2_TAU_POS",
+                "EKF2_TAU_VEL", "EKF2_EV_CTRL")

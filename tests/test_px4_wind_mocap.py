@@ -105,14 +105,14 @@ def test_wind_applies_only_where_the_vehicle_has_the_patch():
 
 
 def test_mocap_parameters_are_owned_known_and_inside_px4_ranges():
-    p = ekf2_params(6.0, 0.002, 0.0035, 1.0, 0.1)
+    p = ekf2_params(6.0, 0.002, 0.0035, 0.1, 0.1)
     assert tuple(p) == px4.MOCAP_PARAMS and set(p) <= OWNED
-    assert p["EKF2_ACC_NOISE"] == 1.0 and p["EKF2_GYR_NOISE"] == 0.1
+    assert p["EKF2_TAU_POS"] == 0.1 and p["EKF2_TAU_VEL"] == 0.1
     # 0: PX4's own IMU noise stays (not written, not owned for this flight), the order kept
     assert tuple(ekf2_params(6.0, 0.002, 0.0035)) == tuple(k for k in px4.MOCAP_PARAMS
-                                                          if k not in ("EKF2_ACC_NOISE", "EKF2_GYR_NOISE"))
-    with pytest.raises(ValueError, match=r"backend.ekf2_acc_noise must be 0 \(PX4's value\) or lie in \[0.01, 1\]"):
-        ekf2_params(6.0, 0.002, 0.0035, 2.0, 0.1)
+                                                          if k not in ("EKF2_TAU_POS", "EKF2_TAU_VEL"))
+    with pytest.raises(ValueError, match=r"backend.ekf2_tau_pos must be 0 \(PX4's value\) or lie in \[0.1, 1\] s"):
+        ekf2_params(6.0, 0.002, 0.0035, 0.05, 0.1)
     for name, v in p.items():
         spec = px4.PARAMS[name]
         assert spec.clamp(v) == pytest.approx(v), name

@@ -52,10 +52,10 @@ backend:
   mocap_noise_pos: 0.002          # m per axis (1 sigma), state_source=mocap
   mocap_noise_att: 0.0035         # rad per axis (1 sigma)
   mocap_delay_ms: 6.0             # EKF2_EV_DELAY: the mocap sample's age on arrival at PX4
-  ekf2_acc_noise: 0.0             # EKF2_ACC_NOISE with state_source=mocap (m/s^2), 0: leave PX4's (0.35);
-                                  # SIH's accelerometer is 0.5/1.7/1.4 per sample (1.0 and 0.1 below changed
-                                  # the estimate-truth gap on SITL only from 4.6 to 4.3 cm RMS)
-  ekf2_gyr_noise: 0.0             # EKF2_GYR_NOISE (rad/s), 0: PX4's (0.015); SIH's gyro 0.14/0.07/0.03
+  ekf2_tau_pos: 0.1               # EKF2_TAU_POS (s) with state_source=mocap, 0: PX4's 0.25 (how fast the
+                                  # published estimate follows the fused one: at 0.25 s SIH's accelerometer noise
+                                  # kept it 2-4 cm from the truth in flight; px4_bridge/mocap.py)
+  ekf2_tau_vel: 0.1               # EKF2_TAU_VEL (s), 0: PX4's 0.25
   originals_file: null            # where the MC_* originals are kept (null: <run dir>/px4_params_original.json);
                                   # after a kill -9: python -m px4_bridge.restore <that file>
   crash:
