@@ -48,7 +48,6 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from metatune_torch.artefact import Artefact, load_artefact  # noqa: E402
@@ -85,7 +84,13 @@ def run(args) -> int:
     sitl = None
     if args.px4:
         from px4_bridge.sitl import SitlProcess
-        sitl = SitlProcess(args.px4, speed_factor=args.speed_factor, instance=args.instance)
+        from px4_bridge.mocap import boot_env
+        try:
+            source = dict(parse_setting(x) for x in args.offboard).get("state_source", "gps")
+        except ValueError as e:
+            raise SystemExit(f"--offboard: {e}") from None
+        sitl = SitlProcess(args.px4, speed_factor=args.speed_factor, instance=args.instance,
+                           extra_env=boot_env(source))
         sitl.start(args.start_timeout)
         if args.url is None:
             args.url = sitl.url

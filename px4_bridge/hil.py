@@ -76,7 +76,9 @@ class Hil:
         a = self.args
         if a.px4 is None:   # --url: a vehicle that is already running (another SITL, the in-repo peer)
             return None
-        sitl = SitlProcess(a.px4, speed_factor=a.speed_factor, instance=a.instance)
+        from .mocap import boot_env
+        sitl = SitlProcess(a.px4, speed_factor=a.speed_factor, instance=a.instance,
+                           extra_env=boot_env(a.state_source))
         if not sitl.built:
             log.info("hil: no SITL binary in %s: building it (7-15 min)", a.px4)
             build(a.px4, jobs=a.jobs)

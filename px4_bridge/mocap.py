@@ -42,6 +42,23 @@ from .telemetry import SampleAge, exp_so3
 log = logging.getLogger(__name__)
 
 EV_CTRL_POS_YAW = 1 | 2 | 8   # EKF2_EV_CTRL bits: horizontal position, vertical position, yaw
+# EKF2 parameters that take effect only at boot (EKF2 sizes its buffers when it starts), for a SITL
+# this package starts for the mocap source (``boot_env``). EKF2 fuses at a horizon EKF2_DELAY_MAX
+# behind now (PX4's 200 ms, raised at boot to the largest EKF2_*_DELAY, e.g. EKF2_ASP_DELAY's
+# 100 ms) and its output predictor integrates the IMU over that horizon: on SIH, whose
+# accelerometer noise is 0.5/1.7/1.4 m/s^2 per sample, that kept the estimate 2-4 cm from the
+# truth in flight while the fused state's vision innovations were 6-9 mm. The mocap's own delay
+# is EKF2_EV_DELAY (6 ms) and no other aiding source is fused, so 20 ms is enough.
+BOOT_PARAMS = {"EKF2_DELAY_MAX": 20.0, "EKF2_ASP_DELAY": 0.0}
+
+
+def boot_env(state_source: str) -> Dict[str, str]:
+    """The environment that sets :data:`BOOT_PARAMS` when PX4 SITL boots (its rcS applies
+    ``PX4_PARAM_<name>=<value>``), for ``state_source`` "mocap"; {} otherwise (PX4's GPS set-up
+    needs its 110 ms GPS delay inside the horizon). A fresh SITL each start, so nothing to restore."""
+    if state_source != "mocap":
+        return {}
+    return {f"PX4_PARAM_{k}": f"{v:g}" for k, v in BOOT_PARAMS.items()}
 HGT_REF_VISION = 3            # EKF2_HGT_REF
 MAG_TYPE_NONE = 5             # EKF2_MAG_TYPE
 

@@ -178,3 +178,18 @@ def test_mocap_sends_each_truth_sample_once_as_vision_odometry_with_the_stated_n
 def _tasks(wind: bool):
     from metatune_torch.evaluation.grid import cell_tasks
     return cell_tasks([(2.0, 2 if wind else 0, "circle_2d")], [0], 40, 0.005)
+
+
+def test_a_sitl_for_the_mocap_source_boots_with_a_short_ekf_horizon():
+    """EKF2's horizon (EKF2_DELAY_MAX) is read only at boot: the SITL the package starts for the
+    mocap source gets it through PX4's PX4_PARAM_<name> start-up variables; PX4's GPS set-up keeps
+    PX4's (its GPS delay must fit in the horizon)."""
+    from px4_bridge.mocap import BOOT_PARAMS, boot_env
+    from px4_bridge.sitl import SitlProcess
+    env = boot_env("mocap")
+    assert env == {"PX4_PARAM_EKF2_DELAY_MAX": "20", "PX4_PARAM_EKF2_ASP_DELAY": "0"}
+    assert boot_env("gps") == {}
+    # the horizon holds the mocap's own delay (EKF2_EV_DELAY)
+    assert BOOT_PARAMS["EKF2_DELAY_MAX"] >= OffboardConfig().mocap_delay_ms
+    sitl = SitlProcess("/nonexistent-px4", extra_env=env)
+    assert {k: sitl.env()[k] for k in env} == env
