@@ -33,9 +33,9 @@ tries once more. A Ctrl-C still propagates (:class:`FlightInterrupted`, a
 The tasks' wind ``tasks.dist`` is streamed to the vehicle each task tick where it can apply it
 (the package's patched SIH: ``wind.py``; ``info["wind_applied"]``), else flown in calm air.
 With ``state_source="mocap"`` EKF2 fuses SIH's truth plus mocap-like noise instead of GPS
-(``mocap.py``): PX4's estimate then sat 2–9 mm from the truth at rest and 4–6 cm RMS in
-flight on SIH (measured; 0.15–0.9 m on GPS), so an RMSE against the truth measures mostly the
-control. Not flown: the tasks' sensor noise ``tasks.noise``
+(``mocap.py``): PX4's estimate then sat 2–9 mm from the truth at rest and 1.5 cm RMS in 2 m/s
+flight on SIH with the package's SITL (EKF2's horizon 20 ms: ``mocap.BOOT_PARAMS``; 5.6 cm with
+PX4's; measured, 0.15–0.9 m on GPS), so an RMSE against the truth measures the control. Not flown: the tasks' sensor noise ``tasks.noise``
 (PX4's EKF has its own); reported in ``info``.
 """
 from __future__ import annotations

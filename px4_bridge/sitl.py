@@ -458,7 +458,7 @@ class SitlProcess:
         env = self.env()
         cmd = [str(self.binary), "-d"] + (["-i", str(self.instance)] if self.instance else [])
         log.info("starting PX4 SITL SIH (%s%s), instance %d (offboard link -> %s) in %s",
-                 " ".join(f"{k}={v}" for k, v in ENV.items()),
+                 " ".join(f"{k}={v}" for k, v in {**ENV, **self.extra_env}.items()),
                  f" PX4_SIM_SPEED_FACTOR={env['PX4_SIM_SPEED_FACTOR']}" if "PX4_SIM_SPEED_FACTOR" in env else "",
                  self.instance, self.url, self.rootfs)
         t0 = time.monotonic()
