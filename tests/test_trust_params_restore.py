@@ -376,6 +376,15 @@ def test_the_backend_restores_a_parameter_whose_confirmation_was_lost(pair, tmp_
         backend.link = None
 
 
+def _peer_dropping(rule):
+    """A peer process (``FAST`` parameters, calibrated time scale) that drops what ``rule`` says
+    (``--drop``): ``(time scale, port, process)``."""
+    scale = calibrated_time_scale()
+    port, proc = peer_process("--rate", "125", "--time-scale", str(scale), "--boot-delay", "0.3", "--duration", "300",
+                              "--drop", rule, *[a for k, v in FAST.items() for a in ("--param", f"{k}={v}")])
+    return scale, port, proc
+
+
 def _evaluate_one_cell(port, scale, run, *extra):
     """``evaluate.py backend=px4`` on the peer process at ``port``: one 0.5 s circle per method."""
     return subprocess.run(
@@ -395,10 +404,7 @@ def test_evaluate_cli_gives_back_a_parameter_whose_confirmation_was_lost(tmp_pat
     baseline flight aborts (aborted:params), the policy flight flies, and the peer holds every
     original at the end, the originals file gone. (evaluate exits 1 here for its own reason:
     the baseline has no flight to compare; it is checked to be that and not a parameter.)"""
-    scale = calibrated_time_scale()
-    port, proc = peer_process("--rate", "125", "--time-scale", str(scale), "--boot-delay", "0.3", "--duration", "300",
-                              "--drop", "out,PARAM_VALUE,skip=1,param_id=MC_ROLLRATE_P",
-                              *[a for k, v in FAST.items() for a in ("--param", f"{k}={v}")])
+    scale, port, proc = _peer_dropping("out,PARAM_VALUE,skip=1,param_id=MC_ROLLRATE_P")
     run = tmp_path / "run"
     try:
         r = _evaluate_one_cell(port, scale, run, "backend.param_retries=0")
@@ -430,10 +436,7 @@ def test_evaluate_cli_exits_1_when_a_parameter_will_not_go_back(tmp_path):
     MC_ROLLRATE_I after the first (the bridge's own write lands, none of the restore's): the
     restore reads it back, finds it not at its original, logs it with both values, keeps exactly
     it in the originals file, and evaluate exits 1 naming it, although every flight flew."""
-    scale = calibrated_time_scale()
-    port, proc = peer_process("--rate", "125", "--time-scale", str(scale), "--boot-delay", "0.3", "--duration", "300",
-                              "--drop", "in,PARAM_SET,skip=1,count=100000,param_id=MC_ROLLRATE_I",
-                              *[a for k, v in FAST.items() for a in ("--param", f"{k}={v}")])
+    scale, port, proc = _peer_dropping("in,PARAM_SET,skip=1,count=100000,param_id=MC_ROLLRATE_I")
     run = tmp_path / "run"
     try:
         r = _evaluate_one_cell(port, scale, run, "backend.param_retries=1")
