@@ -2,8 +2,8 @@
 
 Takes every flight log in ``tests/data/px4_sitl/`` (``*.npz`` as ``px4_bridge.flightlog`` writes
 them: ``benchmarks/px4_vs_stock.py --logs``, ``python -m px4_bridge.hil --logs``):
-``sitl_default_gains_circle_mocap_wind.npz`` was flown on a real PX4 v1.16.0 SITL
-(``SITL_FLIGHTS.md``), ``peer_circle_2d_3ms.npz`` on the IN-REPO PEER (``python -m
+``sitl_default_gains_circle_mocap_wind.npz`` and ``sitl_px4_baseline_3_4ms_mocap.npz`` were flown on a
+real PX4 v1.16.0 SITL (``SITL_FLIGHTS.md``), ``peer_circle_2d_3ms.npz`` on the IN-REPO PEER (``python -m
 px4_bridge.peer``, not PX4: ``README.md`` there). Any log dropped beside them is replayed too.
 """
 from __future__ import annotations
@@ -43,6 +43,9 @@ def test_replay_starts_where_the_flight_started_and_tracks_like_it(path):
         # the model flies the logged reference about as well as the vehicle did (the logged
         # flight's own error is not the model's: a factor, not an equality)
         assert bool(((res.ratio > 0.2) & (res.ratio < 5.0)).all()), res.ratio.tolist()
+    # over a flight, with PX4's rate loop in it, the model's error is the vehicle's within 30 %
+    # (measured: 0.84 / 0.96 on the SITL logs, 0.89 on the peer's)
+    assert 0.7 < float(on.ratio.mean()) < 1.3, on.ratio.tolist()
     # the rate loop is in the model: PX4's rate gain was set from the first tick's k_Ω ...
     k_W = torch.as_tensor(log["gains"][list(on.index), 0, L.G_KW])
     lo, hi = (torch.tensor(b, dtype=k_W.dtype) for b in PX4RateLoop().rate_gain_bounds(SIH_QUADX))
