@@ -13,6 +13,7 @@
    state source (``--state-source mocap``, the default: SIH's truth plus mocap-like noise fused
    by EKF2 instead of GPS, ``mocap.py``; ``gps``: PX4's own set-up);
 3. a SITL that stops answering is restarted (``--max-restarts``) and the chunk flown again;
+   the cells a crash left unflown in its take-off fly in another one;
    every flight is appended to ``flights.csv`` as it lands, so nothing flown is lost;
 4. writes ``table2.md`` / ``table2.csv`` (per cell, mean ± std over the seeds' ok flights,
    RMSE against the truth and against PX4's estimate; the policy/baseline and stock/policy
@@ -48,6 +49,7 @@ log = logging.getLogger("px4_bridge.hil")
 
 METHODS = ("baseline", "policy", "stock")
 KINDS = ("circle_2d", "circle_3d", "figure8")
+NOT_FLOWN = "aborted:not_flown"   # a cell an earlier crash or abort of its take-off left unflown
 FIELDS = ("method", "kind", "speed", "wind", "seed", "status", "rmse_truth", "rmse_est", "wind_applied",
           "state_source", "est_truth_gap", "late_frac", "flight", "sitl_restarts")
 
@@ -134,39 +136,60 @@ class Hil:
         bad = [r for r in self.rows if r["status"] != "ok"]
         return 1 if bad or left else 0
 
-    def _fly_chunk(self, method, arts, chunk, seed, tasks):
+    def _fly_once(self, method, arts, tasks):
+        """One take-off flying ``tasks``; a SITL that stops answering is restarted and the flight
+        flown again (``--max-restarts``)."""
         for attempt in range(self.args.max_restarts + 1):
-            t1 = time.monotonic()
             fl = self.stock.fly(tasks) if method == "stock" else self.be.fly(arts[method], tasks)
             if not fl.halt:
-                break
+                return fl
             if attempt == self.args.max_restarts or self.sitl is None:
                 raise RuntimeError(f"hil: PX4 stopped answering ({attempt + 1} time(s); "
                                    f"{'no SITL of ours to restart' if self.sitl is None else 'restarts used up'}): "
                                    f"{fl.halt}")
             self._restart(fl.halt)
-        info, st = fl.info, fl.statuses()
-        self.flight_no += 1
-        ticks = max(int(info.get("ticks", 0)), 1)
-        rows = []
-        for j, (v, w, kind) in enumerate(chunk):
-            rows.append({"method": method, "kind": kind, "speed": v, "wind": w, "seed": seed, "status": st[j],
-                         "rmse_truth": info["rmse_truth"][j], "rmse_est": info["rmse_est"][j],
-                         "wind_applied": bool(info.get("wind_applied")) if w > 0 else "",
-                         "state_source": info.get("state_source"), "est_truth_gap": info["est_truth_gap_rmse"][j],
-                         "late_frac": int(info.get("overruns", 0)) / ticks, "flight": self.flight_no,
-                         "sitl_restarts": self.restarts})
-        self.rows += rows
-        with open(self.csv_path, "a", newline="") as f:
-            csv.DictWriter(f, FIELDS).writerows(rows)
-        if self.args.logs:
-            from .flightlog import save_flight
-            save_flight(os.path.join(self.args.logs, f"flight{self.flight_no}_{method}.npz"), fl,
-                        [f"{k} {v:g} wind{w}" for v, w, k in chunk], dist=tasks.dist.numpy(), seed=seed)
-        log.info("hil: %s seed %d %s: %s; RMSE truth %s est %s (%.0f s)", method, seed,
-                 ", ".join(f"{k} {v:g} w{w}" for v, w, k in chunk), st,
-                 [round(r["rmse_truth"], 3) for r in rows], [round(r["rmse_est"], 3) for r in rows],
-                 time.monotonic() - t1)
+
+    def _fly_chunk(self, method, arts, chunk, seed, tasks):
+        """Fly ``chunk``'s cells in one take-off; the cells a crash or abort left unflown
+        (``aborted:not_flown``) go up again in another take-off, so one cell's crash costs
+        no other cell (each take-off settles at least its first cell)."""
+        todo = list(range(len(chunk)))
+        while todo:
+            t1 = time.monotonic()
+            sub = [chunk[j] for j in todo]
+            sub_tasks = tasks if len(todo) == len(chunk) else tasks.split(todo)
+            fl = self._fly_once(method, arts, sub_tasks)
+            info, st = fl.info, fl.statuses()
+            rest = [i for i, x in enumerate(st) if x == NOT_FLOWN]
+            if len(rest) == len(sub):  # nothing settled: record them as they are (no loop)
+                rest = []
+            self.flight_no += 1
+            ticks = max(int(info.get("ticks", 0)), 1)
+            rows = []
+            for i, (v, w, kind) in enumerate(sub):
+                if i in rest:
+                    continue
+                rows.append({"method": method, "kind": kind, "speed": v, "wind": w, "seed": seed, "status": st[i],
+                             "rmse_truth": info["rmse_truth"][i], "rmse_est": info["rmse_est"][i],
+                             "wind_applied": bool(info.get("wind_applied")) if w > 0 else "",
+                             "state_source": info.get("state_source"), "est_truth_gap": info["est_truth_gap_rmse"][i],
+                             "late_frac": int(info.get("overruns", 0)) / ticks, "flight": self.flight_no,
+                             "sitl_restarts": self.restarts})
+            self.rows += rows
+            with open(self.csv_path, "a", newline="") as f:
+                csv.DictWriter(f, FIELDS).writerows(rows)
+            if self.args.logs:
+                from .flightlog import save_flight
+                save_flight(os.path.join(self.args.logs, f"flight{self.flight_no}_{method}.npz"), fl,
+                            [f"{k} {v:g} wind{w}" for v, w, k in sub], dist=sub_tasks.dist.numpy(), seed=seed)
+            log.info("hil: %s seed %d %s: %s; RMSE truth %s est %s (%.0f s)", method, seed,
+                     ", ".join(f"{k} {v:g} w{w}" for v, w, k in sub), st,
+                     [round(float(x), 3) for x in info["rmse_truth"]], [round(float(x), 3) for x in info["rmse_est"]],
+                     time.monotonic() - t1)
+            if rest:
+                log.warning("hil: %s: %d cell(s) left unflown by that take-off (%s): flying them in another",
+                            method, len(rest), ", ".join(f"{sub[i][2]} {sub[i][0]:g} w{sub[i][1]}" for i in rest))
+            todo = [todo[i] for i in rest]
 
     def _restart(self, why: str):
         self.restarts += 1
