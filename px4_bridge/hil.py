@@ -301,6 +301,36 @@ def _fmtx(v) -> str:
     return "nan" if v is None else f"{v:.3f}"
 
 
+def report_from_csv(a) -> int:
+    """``--report``: the table of the rows in ``a.report`` (flights.csv files), the grid (kinds,
+    speeds, winds, seeds, methods) being what the rows hold; exit 0 when every cell's last row is ok."""
+    rows = {}
+    for path in a.report:
+        with open(path, newline="") as f:
+            for r in csv.DictReader(f):
+                r = dict(r, speed=float(r["speed"]), wind=int(r["wind"]), seed=int(r["seed"]),
+                         rmse_truth=float(r["rmse_truth"] or "nan"), rmse_est=float(r["rmse_est"] or "nan"))
+                rows[(r["method"], r["kind"], r["speed"], r["wind"], r["seed"])] = r
+    if not rows:
+        raise ValueError(f"no flights in {a.report}")
+    rs = list(rows.values())
+    a.methods = [m for m in METHODS if any(r["method"] == m for r in rs)]
+    a.kinds = [k for k in KINDS if any(r["kind"] == k for r in rs)]
+    a.speeds = sorted({r["speed"] for r in rs})
+    a.wind_levels = sorted({r["wind"] for r in rs})
+    a.seeds = sorted({r["seed"] for r in rs})
+    a.state_source = ",".join(sorted({r["state_source"] for r in rs}))
+    a.baseline = a.baseline or "(as flown)"
+    a.policy = a.policy or "(as flown)"
+    h = Hil(a)
+    h.rows = rs
+    os.makedirs(a.out, exist_ok=True)
+    cells = sorted({(r["speed"], r["wind"], r["kind"]) for r in rs})
+    summary = h._report(cells, 0.0, {})
+    print(summary["line"])
+    return 0 if all(r["status"] == "ok" for r in rs) else 1
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m px4_bridge.hil", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -312,8 +342,13 @@ def main(argv=None) -> int:
                                      "needed, a fresh SITL started, restarted if it dies, and stopped at the end")
     where.add_argument("--url", help="fly a vehicle that is already running on this MAVLink URL instead (e.g. "
                                      "udpin:127.0.0.1:14540; no restarts)")
-    ap.add_argument("--baseline", required=True, help="the adj_fixed baseline's artefact.pt")
-    ap.add_argument("--policy", required=True, help="the MetaTune policy's artefact.pt")
+    where.add_argument("--report", nargs="+", metavar="FLIGHTS_CSV",
+                       help="fly nothing: write table2.md / table2.csv / summary.json into --out from the flights.csv "
+                            "of earlier runs (e.g. cells flown again, or seeds flown separately; per method, kind, "
+                            "speed, wind and seed the last file's row wins; give the runs' --duration and "
+                            "--speed-factor for the header)")
+    ap.add_argument("--baseline", help="the adj_fixed baseline's artefact.pt (required to fly)")
+    ap.add_argument("--policy", help="the MetaTune policy's artefact.pt (required to fly)")
     ap.add_argument("--out", default="outputs/hil", help="output folder (default outputs/hil)")
     ap.add_argument("--kinds", nargs="+", default=list(KINDS), choices=KINDS)
     ap.add_argument("--speeds", nargs="+", type=float, default=[2.0, 3.0, 4.0])
@@ -350,6 +385,15 @@ def main(argv=None) -> int:
         OffboardConfig.from_kwargs({"state_source": a.state_source, **a.offboard})
     except ValueError as e:
         ap.error(f"--offboard: {e}")
+    if a.report:
+        try:
+            return report_from_csv(a)
+        except (OSError, ValueError, KeyError) as e:
+            print(f"hil: --report: {e}", file=sys.stderr)
+            return 2
+    for role in ("baseline", "policy"):
+        if not getattr(a, role):
+            ap.error(f"--{role} is required to fly (only --report flies nothing)")
     from metatune_torch.artefact import load_artefact
     arts = {}
     for role in ("baseline", "policy"):

@@ -71,3 +71,41 @@ def test_a_crash_on_every_first_cell_still_ends(tmp_path):
     h = _hil(tmp_path, be)
     h._fly_chunk("baseline", {"baseline": None}, chunk, 0, cell_tasks(chunk, [0], 20, 0.005))
     assert len(be.flights) == 3 and [r["status"] for r in h.rows] == ["crash"] * 3
+
+
+def _write_rows(path, rows):
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, FIELDS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in FIELDS})
+
+
+def test_report_rebuilds_the_table_from_runs_and_a_reflight(tmp_path):
+    """``python -m px4_bridge.hil --report a.csv b.csv``: the later file's row of a cell wins (a
+    cell flown again replaces its ``aborted:not_flown``), nothing is flown, exit 0 once every
+    cell is ok."""
+    import os
+    import subprocess
+    import sys
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    row = lambda m, k, st, x: {"method": m, "kind": k, "speed": 4.0, "wind": 2, "seed": 0, "status": st,  # noqa: E731
+                               "rmse_truth": x, "rmse_est": x, "state_source": "mocap"}
+    first = [row("baseline", "circle_2d", "ok", 0.2), row("policy", "circle_2d", "ok", 0.1),
+             row("stock", "circle_2d", "ok", 0.9), row("baseline", "figure8", "ok", 0.4),
+             row("policy", "figure8", "aborted:not_flown", ""), row("stock", "figure8", "ok", 1.2)]
+    _write_rows(tmp_path / "a.csv", first)
+    _write_rows(tmp_path / "b.csv", [row("policy", "figure8", "ok", 0.3)])
+    run = lambda *csvs: subprocess.run([sys.executable, "-m", "px4_bridge.hil", "--report", *csvs, "--out",  # noqa: E731
+                                        str(tmp_path / "out"), "--duration", "5"], cwd=root, capture_output=True,
+                                       text=True, timeout=120)
+    r = run(str(tmp_path / "a.csv"))
+    assert r.returncode == 1, r.stderr[-2000:]
+    r = run(str(tmp_path / "a.csv"), str(tmp_path / "b.csv"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    last = r.stdout.strip().splitlines()[-1]
+    # per-cell policy/baseline 0.5 and 0.75 -> mean 0.625; stock/policy min(9, 4) = 4
+    assert "policy_over_baseline_4ms=0.625" in last and "stock_over_policy_min=4.000" in last, last
+    table = (tmp_path / "out" / "table2.md").read_text()
+    assert "| figure8 | 4 m/s | 2 | 0.400 ± 0.000 | 0.300 ± 0.000 | 1.200 ± 0.000 |" in table, table
+    assert "not ok" not in table
