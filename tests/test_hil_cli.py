@@ -42,7 +42,11 @@ def test_hil_refuses_bad_input_in_one_line(tmp_path, artefacts):
     r = _hil("--url", "udpin:127.0.0.1:9", "--baseline", artefacts[0], "--policy", artefacts[1], "--speeds", "100")
     assert r.returncode == 2 and "--speeds must lie in (0, 10] m/s" in r.stderr
     r = _hil("--baseline", artefacts[0], "--policy", artefacts[1])
-    assert r.returncode == 2 and "one of the arguments --px4 --url is required" in r.stderr
+    assert r.returncode == 2 and "one of the arguments --px4 --url --report is required" in r.stderr
+    r = _hil("--url", "udpin:127.0.0.1:9", "--policy", artefacts[1])
+    assert r.returncode == 2 and "--baseline is required to fly (only --report flies nothing)" in r.stderr
+    r = _hil("--report", str(tmp_path / "none.csv"))
+    assert r.returncode == 2 and r.stderr.startswith("hil: --report:") and "Traceback" not in r.stderr
     r = _hil("--url", "udpin:127.0.0.1:9", "--baseline", artefacts[0], "--policy", artefacts[1],
              "--offboard", "settle_s=-1")
     assert r.returncode == 2 and "--offboard: offboard.settle_s must be finite and >= 0, got -1" in r.stderr
