@@ -81,27 +81,27 @@ def _fmt(xs) -> str:
 
 
 def run(args) -> int:
+    try:
+        overrides = dict(parse_setting(x) for x in args.offboard)
+    except ValueError as e:
+        raise SystemExit(f"--offboard: {e}") from None
     sitl = None
     if args.px4:
         from px4_bridge.sitl import SitlProcess
         from px4_bridge.mocap import boot_env
-        try:
-            source = dict(parse_setting(x) for x in args.offboard).get("state_source", "gps")
-        except ValueError as e:
-            raise SystemExit(f"--offboard: {e}") from None
         sitl = SitlProcess(args.px4, speed_factor=args.speed_factor, instance=args.instance,
-                           extra_env=boot_env(source))
+                           extra_env=boot_env(overrides.get("state_source", "gps")))
         sitl.start(args.start_timeout)
         if args.url is None:
             args.url = sitl.url
     try:
-        return _bench(args, sitl)
+        return _bench(args, sitl, overrides)
     finally:
         if sitl is not None:
             sitl.stop()
 
 
-def _bench(args, sitl) -> int:
+def _bench(args, sitl, overrides: dict) -> int:
     if args.url is None:
         args.url = f"udpin:127.0.0.1:{14540 + args.instance}"
     art = load_artefact(args.artefact) if args.artefact else default_artefact(args.dt)
@@ -113,10 +113,6 @@ def _bench(args, sitl) -> int:
     # every control tick (OffboardConfig's default, 200 Hz, capped at 1/dt by the loop): a 10 ms
     # hold of a 5 ms controller's command cost the tuned policy half its margin on the peer
     rate = args.rate if args.rate else 1.0 / art.dt
-    try:
-        overrides = dict(parse_setting(x) for x in args.offboard)
-    except ValueError as e:
-        raise SystemExit(f"--offboard: {e}") from None
 
     def backends():
         be = PX4Backend(args.url, connect_timeout=args.connect_timeout, time_scale=time_scale, vehicle=SIH_QUADX,

@@ -42,6 +42,8 @@ from .telemetry import SampleAge, exp_so3
 log = logging.getLogger(__name__)
 
 EV_CTRL_POS_YAW = 1 | 2 | 8   # EKF2_EV_CTRL bits: horizontal position, vertical position, yaw
+HGT_REF_VISION = 3            # EKF2_HGT_REF
+MAG_TYPE_NONE = 5             # EKF2_MAG_TYPE
 # EKF2 parameters that take effect only at boot (EKF2 sizes its buffers when it starts), for a SITL
 # this package starts for the mocap source (``boot_env``). EKF2 fuses at a horizon EKF2_DELAY_MAX
 # behind now (PX4's 200 ms, raised at boot to the largest EKF2_*_DELAY, e.g. EKF2_ASP_DELAY's
@@ -59,8 +61,6 @@ def boot_env(state_source: str) -> Dict[str, str]:
     if state_source != "mocap":
         return {}
     return {f"PX4_PARAM_{k}": f"{v:g}" for k, v in BOOT_PARAMS.items()}
-HGT_REF_VISION = 3            # EKF2_HGT_REF
-MAG_TYPE_NONE = 5             # EKF2_MAG_TYPE
 
 
 def ekf2_params(delay_ms: float, noise_pos: float, noise_att: float, tau_pos: float = 0.0,
