@@ -134,12 +134,21 @@ def test_unknown_parameter_fails_within_its_timeout_and_only_owned_ones_are_set(
 
 
 def test_rate_limit(pair):
+    """Every message waits 1 / rate_hz after the one before it. The bound is a lower one taken
+    from before the first send to after the last, so load (which only lengthens the sleeps and
+    the replies) cannot break it, whatever the round trip of each reply."""
     _, link = pair
     pc = ParamClient(link, rate_hz=20.0)
+    sent, send = [], link.send
+    link.send = lambda *a, **k: (sent.append(a[0]), send(*a, **k))[1]
+    t0 = link.clock.now()
     pc.get("MC_ROLL_P")
-    t0 = time.monotonic()
-    pc.set_many({"MC_ROLL_P": 6.0, "MC_PITCH_P": 6.0, "MC_YAW_P": 2.0})  # 3 reads + 3 sets after the first read
-    assert time.monotonic() - t0 >= 5 * 0.05 - 0.01
+    pc.set_many({"MC_ROLL_P": 6.0, "MC_PITCH_P": 6.0, "MC_YAW_P": 2.0})
+    elapsed = link.clock.now() - t0
+    link.send = send
+    paced = [m for m in sent if m.startswith("param_")]  # every parameter message goes through the pacer
+    assert sent.count("param_set") == 3 and len(paced) >= 6
+    assert elapsed >= (len(paced) - 1) * 0.05 - 1e-6
     pc.restore()
 
 
