@@ -16,7 +16,7 @@ from omegaconf import OmegaConf
 
 from metatune_torch import layout as L
 from metatune_torch.disturbances import WindProfile
-from metatune_torch.evaluation.grid import GRID_KINDS, GridSpec, cell_tasks
+from metatune_torch.evaluation.grid import GRID_KINDS, GRID_REACH, WIND_LEVELS, GridSpec, cell_tasks
 from metatune_torch.reference import flatness_thrust
 from metatune_torch.tasks import FLYABLE, TaskDistribution, make_tasks
 from metatune_torch.trajectories import sample_trajectory
@@ -57,8 +57,8 @@ def _grid_tasks(vehicle):
     return cell_tasks(_cells(), [0], GRID_STEPS, 0.005, vehicle=vehicle)
 
 
-def _assert_within(tasks, vehicle, limits=FLYABLE):
-    thrust, tilt = peak_reach(tasks.ref[..., L.R_A], tasks.ref[..., L.R_V], vehicle)
+def _assert_within(tasks, vehicle, limits=GRID_REACH):
+    thrust, tilt = peak_reach(tasks.ref[..., L.R_A], tasks.ref[..., L.R_V], vehicle, limits.wind_force)
     lim = limits.thrust_limit(vehicle)
     for i in range(tasks.batch):
         where = f"{tasks.kinds[i]} at {float(tasks.speeds[i]):g} m/s, size {float(tasks.sizes[i]):.3f} m"
@@ -79,7 +79,7 @@ def test_the_grid_flies_references_within_the_sih_quadx_reach():
     f0, t0 = peak_reach(nominal.ref[..., L.R_A], nominal.ref[..., L.R_V], SIH_QUADX)
     i = [k for k in range(tasks.batch) if tasks.kinds[k] == "figure8" and float(tasks.speeds[k]) == 4.0][0]
     assert float(f0[i]) > 21.0 and float(t0[i]) > 62.0
-    assert float(thrust[i]) < 18.0 and float(tasks.sizes[i]) > 2.5
+    assert float(thrust[i]) < 18.0 and float(tasks.sizes[i]) > 4.5
     torch.testing.assert_close(tasks.ref, _grid_tasks(SIH_QUADX).ref, rtol=0, atol=0)
 
 
@@ -89,11 +89,41 @@ def test_every_grid_cell_is_within_reach_of_the_vehicle(name):
     tasks = _grid_tasks(vehicle)
     _assert_within(tasks, vehicle)
     assert bool((tasks.sizes >= 2.0).all())
-    same = make_tasks(list(tasks.kinds), tasks.speeds, list(tasks.wind), GRID_STEPS, vehicle=vehicle)
+    same = make_tasks(list(tasks.kinds), tasks.speeds, list(tasks.wind), GRID_STEPS, vehicle=vehicle,
+                      flyable=GRID_REACH)
     assert torch.equal(same.sizes, tasks.sizes)          # the grid's sizes are make_tasks' rule
     # and the rule is what made it so: some cell at its nominal size is beyond this vehicle's reach
     f, t = curve_reach("figure8", 4.0, 2.0, vehicle)
     assert not bool(FLYABLE.within(f, t, vehicle))
+
+
+def test_grid_keeps_the_strongest_wind_in_reserve_in_every_azimuth():
+    """The grid's reserve is level 2's 2 N constant force plus its 2 N gust, horizontal. Against a
+    brute force over 360 azimuths of that force added to every sample's thrust vector, the closed
+    form (along F's horizontal part) is the worst case, and every grid reference stays within
+    0.9 · 4 T_max and 55° with it. Sized for calm air only, the 4 m/s figure-8 (2.94 m, the size
+    that crashed on PX4 SITL in wind) is beyond reach with it."""
+    D = GRID_REACH.wind_force
+    assert D == max(w.force + w.gust_force for w in WIND_LEVELS.values()) == 4.0
+    tasks = cell_tasks(_cells(), [0], GRID_STEPS, 0.005)
+    F = -tasks.ref[..., L.R_A] + torch.tensor([0.0, 0.0, SIH_QUADX.gravity], dtype=F64)
+    F = SIH_QUADX.mass * F - SIH_QUADX.drag * tasks.ref[..., L.R_V]
+    psi = torch.arange(360, dtype=F64) * (math.pi / 180)
+    push = D * torch.stack((psi.cos(), psi.sin(), torch.zeros_like(psi)), -1)       # (360, 3) N
+    Fw = F[..., None, :] + push                                                      # (B, N, 360, 3)
+    brute_thrust = Fw.norm(dim=-1).amax(-1)
+    brute_tilt = torch.rad2deg(torch.atan2(Fw[..., :2].norm(dim=-1), Fw[..., 2])).amax(-1)
+    thrust, tilt = thrust_tilt(tasks.ref[..., L.R_A], tasks.ref[..., L.R_V], SIH_QUADX, D)
+    assert bool((thrust >= brute_thrust - 1e-9).all()) and float((thrust - brute_thrust).max()) < 1e-3
+    assert bool((tilt >= brute_tilt - 1e-9).all()) and float((tilt - brute_tilt).max()) < 1e-2
+    _assert_within(tasks, SIH_QUADX)
+    f, t = curve_reach("figure8", 4.0, 2.936, SIH_QUADX, wind_force=D)
+    assert not bool(GRID_REACH.within(f, t, SIH_QUADX)) and float(t) > 60.0
+    f, t = curve_reach("figure8", 4.0, 2.936, SIH_QUADX)
+    assert bool(FLYABLE.within(f, t, SIH_QUADX))
+    # one size per (speed, kind) whatever the wind level: levels compare like with like
+    windy = cell_tasks([(4.0, w, "figure8") for w in (0, 1, 2)], [0, 1], GRID_STEPS, 0.005)
+    assert torch.equal(windy.ref, windy.ref[:1].expand_as(windy.ref))
 
 
 def test_the_size_rule_keeps_the_nominal_size_where_already_flyable():
@@ -228,9 +258,12 @@ def test_reach_script_reports_every_grid_cell_within_reach():
     assert len(rows) == len(GRID_KINDS) * len(SPEEDS)
     for ln in rows:
         cols = [c.strip() for c in ln.strip("|").split("|")]
-        assert float(cols[5]) >= float(cols[2]) and float(cols[6]) <= 30.78 + 0.01 and float(cols[7]) <= 55.0
+        assert float(cols[5]) >= float(cols[2]) and float(cols[8]) <= 30.78 + 0.01 and float(cols[9]) <= 55.0
+        assert float(cols[8]) > float(cols[6]) and float(cols[9]) > float(cols[7])   # the wind in reserve
     final = r.stdout.strip().splitlines()[-1]
-    assert final.startswith("reach: vehicle=x500 ") and "figure8@4:3.1" in final
+    assert final.startswith("reach: vehicle=x500 ") and "figure8@4:3.7" in final and "wind_force_n=4 " in final
+    calm = _script("--vehicle", "x500", "--wind-force", "0")
+    assert calm.returncode == 0 and "figure8@4:3.1" in calm.stdout.strip().splitlines()[-1]
     bad = _script("--thrust-fraction", "1.5")
     assert bad.returncode == 2 and "reach.thrust_fraction" in bad.stderr and "Traceback" not in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1

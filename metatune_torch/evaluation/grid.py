@@ -21,6 +21,16 @@ roll/pitch torque authority ≈ 2 N·m at hover thrust), force in world NED, tor
   training distribution's range (``TaskDistribution``: up to 2 N, 0.05 N·m) and survivable
   for the SIH quad-X with gains whose rotational ESO respects its 50 ms motor lag.
 
+References (``cell_tasks``): one per (speed, kind), the same at every wind level so that the
+levels compare like with like. Each is sized to be within the rotors' reach *in the strongest
+wind*: ``GRID_REACH`` keeps, on top of the reference's own demand (≤ 0.9 · 4 T_max, ≤ 55°),
+the largest horizontal force of the wind levels in reserve (level 2: 2 N constant + a 2 N
+gust = 4 N, in any azimuth; ``trajectories.reach``). A curve that asks more grows, shape and
+speed kept. On the SIH quad-X this grows the 4 m/s 3D circle (2.02 -> 3.26 m) and the 3 and
+4 m/s figure-8s (2 -> 2.34 m, 2.94 -> 4.63 m; ``python benchmarks/reach.py``): sized for
+calm air only, the 4 m/s figure-8 asked 56–57° in levels 1 and 2 on PX4 SITL and crashed for
+every method, PX4's own position controller included.
+
 Per flight: position RMSE ``sqrt(mean_k ‖p_k − p_ref,k‖²)`` (m) over the whole flight,
 ground truth of the backend, and a status: ``ok``, ``crash`` (the controller diverged: no
 RMSE, never averaged) or ``aborted:<reason>`` (the flight was cut short by something that is
@@ -45,7 +55,8 @@ import torch
 from ..artefact import Artefact, _int, _real
 from .backend import BackendError, is_aborted
 from ..disturbances import WindProfile, sample_disturbance
-from ..tasks import KINDS, SensorNoise, TaskBatch, make_tasks
+from ..tasks import FLYABLE, KINDS, SensorNoise, TaskBatch, make_tasks
+from ..trajectories.reach import ReachLimits
 from ..vehicles import VehicleParams
 
 log = logging.getLogger(__name__)
@@ -57,6 +68,11 @@ WIND_LEVELS: Dict[int, WindProfile] = {
     2: WindProfile(force=2.0, torque=0.04, gust_count=2, gust_force=2.0, gust_torque=0.04,
                    gust_duration=(0.5, 2.0), noise_force=0.4, noise_torque=0.008, noise_tau=0.5),
 }
+# What every cell's reference leaves the rotors: make_tasks' limits, and the strongest level's
+# constant force plus its strongest gust in reserve, horizontal (module docstring). The gusts'
+# small vertical part and the turbulence (not bounded) are left to the 10 % thrust margin.
+GRID_REACH = ReachLimits(FLYABLE.thrust_fraction, FLYABLE.tilt_max_deg,
+                         wind_force=max(w.force + w.gust_force for w in WIND_LEVELS.values()))
 WIND_LABELS = {0: "0 (calm)", 1: "1 (1 N, 0.02 N·m)", 2: "2 (2 N, 0.04 N·m)"}
 GRID_KINDS = ("circle_2d", "circle_3d", "figure8")
 METHODS = ("baseline", "policy")
@@ -269,16 +285,18 @@ class GridResult:
 
 def cell_tasks(cells: Sequence[tuple], seeds: Sequence[int], n_steps: int, dt: float,
                noise: SensorNoise = SensorNoise(), dtype=torch.float64,
-               vehicle: Optional[VehicleParams] = None) -> TaskBatch:
+               vehicle: Optional[VehicleParams] = None, reach: ReachLimits = GRID_REACH) -> TaskBatch:
     """Tasks for ``cells × seeds`` (row ``i·S + j`` = cell i, seed j). The references come
-    from ``make_tasks`` (for ``vehicle``, the airframe flown; None: make_tasks' default); the
+    from ``make_tasks`` sized by ``reach`` (default ``GRID_REACH``; ``tasks.FLYABLE``: calm air,
+    the rule before the wind reserve) for ``vehicle`` (the airframe flown; None: make_tasks'
+    default); the
     disturbance and the sensor noise of (wind level, seed) are drawn from
     ``torch.Generator().manual_seed(seed)``, so they do not depend on the kind, the speed or on
     which other cells are in the grid."""
     rows = [(c, s) for c in cells for s in seeds]
     kw = {} if vehicle is None else {"vehicle": vehicle}
     tasks = make_tasks([c[2] for c, _ in rows], [c[0] for c, _ in rows], [WindProfile()] * len(rows),
-                       n_steps, dt, SensorNoise(0.0, 0.0, 0.0), seed=0, dtype=dtype, **kw)
+                       n_steps, dt, SensorNoise(0.0, 0.0, 0.0), seed=0, dtype=dtype, flyable=reach, **kw)
     draws = {}
     for level in dict.fromkeys(c[1] for c in cells):
         for s in seeds:

@@ -42,9 +42,9 @@ from ..closed_loop import ClosedLoop, Rollout
 from ..dynamics import fill_delay_line, plant_parameters
 from ..px4_rate_loop import PX4RateLoop, px4_tasks
 from ..rollout import rollout
-from ..tasks import SensorNoise
+from ..tasks import FLYABLE, SensorNoise
 from ..vehicles import SIH_QUADX, VehicleParams
-from .grid import cell_tasks
+from .grid import GRID_REACH, cell_tasks
 
 REQUIRED = ("t", "pos", "pos_ref", "gains", "xh", "cells")
 
@@ -130,9 +130,14 @@ def replay(log: Union[str, dict], px4: Optional[PX4RateLoop] = None, vehicle: Ve
     idx = torch.tensor(flown)
     pos, pos_ref, gains, xh, pos_est = pos[idx], pos_ref[idx], gains[idx], xh[idx], pos_est[idx]
     cells = tuple(str(log["cells"][b]) for b in flown)
-    tasks = cell_tasks([_cell(c) for c in cells], [seed], N, dt, noise=noise, vehicle=vehicle)
-    gap = (tasks.ref[..., L.R_P] - pos_ref).abs().max().item()
-    if gap > 1e-6:
+    # the grid's size rule, or for a log flown before the wind reserve (2026-12-20) the calm one:
+    # whichever rebuilds the logged reference
+    for reach in (GRID_REACH, FLYABLE):
+        tasks = cell_tasks([_cell(c) for c in cells], [seed], N, dt, noise=noise, vehicle=vehicle, reach=reach)
+        gap = (tasks.ref[..., L.R_P] - pos_ref).abs().max().item()
+        if gap <= 1e-6:
+            break
+    else:
         raise ValueError(f"flight log: the reference of cells {list(cells)} rebuilt here is {gap:.3g} m off the "
                          "logged pos_ref (not a px4_vs_stock grid flight, or another trajectory definition)")
     B = len(flown)

@@ -14,6 +14,17 @@ limit (``controller.ControllerLimits.tilt_max_deg``, 55°, PX4-like): a referenc
 cannot be tracked by any gains, and a grid cell beyond them measures saturation, not the
 controller.
 
+A reference flown in wind must leave room for the wind as well: ``wind_force`` ``D`` (N) is a
+horizontal force of any azimuth that the rotors must be able to cancel on top of the
+reference's demand. The worst azimuth is along ``F``'s horizontal part ``F_h``, so per sample
+the demand becomes (exactly, over the disc of such forces) ::
+
+    sqrt((|F_h| + D)² + F_z²)     and     atan2(|F_h| + D, F_z)
+
+The evaluation grid sizes its curves with the largest horizontal force its wind levels can
+bring, a level's constant force plus its strongest gust (``evaluation.grid.GRID_REACH``);
+the vertical part of a gust and the turbulence are left to the thrust margin.
+
 The closed curves of ``periodic.py`` keep their shape and mean speed ``v`` when their size
 ``s`` (m) grows: along the curve parameter θ the velocity is ``v V(θ)`` and the acceleration
 ``(v²/s) W(θ)``, so a larger curve asks for less (the drag part ``c_v v`` does not shrink: a
@@ -57,19 +68,24 @@ N_SAMPLES = 1024
 class ReachLimits:
     """What a reference may ask of the vehicle.
 
-    thrust_fraction   of the rotors' total ``4 T_max``, in (0, 1]
-    tilt_max_deg      deg, in (0, 90): between the thrust vector and the vertical
+    thrust_fraction     of the rotors' total ``4 T_max``, in (0, 1]
+    tilt_max_deg        deg, in (0, 90): between the thrust vector and the vertical
+    wind_force          N, >= 0 and finite: a horizontal force of any azimuth left in reserve
+                        on top of the reference's demand (module docstring); 0: calm air
     """
 
     thrust_fraction: float = 0.9
     tilt_max_deg: float = 55.0
+    wind_force: float = 0.0
 
     def __post_init__(self):
-        f, t = self.thrust_fraction, self.tilt_max_deg
+        f, t, d = self.thrust_fraction, self.tilt_max_deg, self.wind_force
         if isinstance(f, bool) or not isinstance(f, (int, float)) or not (0 < f <= 1):
             raise ValueError(f"reach.thrust_fraction must be a number in (0, 1] (of 4 T_max), got {f!r}")
         if isinstance(t, bool) or not isinstance(t, (int, float)) or not (0 < t < 90):
             raise ValueError(f"reach.tilt_max_deg must be a number in (0, 90) deg, got {t!r}")
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or not (0 <= d < math.inf):
+            raise ValueError(f"reach.wind_force must be a finite number >= 0 N, got {d!r}")
 
     def thrust_limit(self, vehicle: VehicleParams) -> float:
         """``thrust_fraction · 4 T_max``, N."""
@@ -80,20 +96,25 @@ class ReachLimits:
         return (thrust <= self.thrust_limit(vehicle)) & (tilt_deg <= self.tilt_max_deg)
 
 
-def thrust_tilt(acc: torch.Tensor, vel: torch.Tensor, vehicle: VehicleParams) -> Tuple[torch.Tensor, torch.Tensor]:
+def thrust_tilt(acc: torch.Tensor, vel: torch.Tensor, vehicle: VehicleParams,
+                wind_force: float = 0.0) -> Tuple[torch.Tensor, torch.Tensor]:
     """Per sample ``(collective thrust N, tilt deg)`` (shape ``acc.shape[:-1]``) that the world-NED
     acceleration ``acc`` (..., 3, m/s²) at velocity ``vel`` (..., 3, m/s) asks of ``vehicle``,
-    with its mass, gravity and linear drag."""
+    with its mass, gravity and linear drag; with ``wind_force`` ``D`` (N) the worst case over a
+    horizontal force of that size in any azimuth (module docstring)."""
     F = flatness_force(acc, vehicle.mass, vehicle.gravity, vel, vehicle.drag)
-    thrust = F.norm(dim=-1)
-    tilt = torch.rad2deg(torch.atan2(F[..., :2].norm(dim=-1), F[..., 2]))
+    horizontal = F[..., :2].norm(dim=-1) + wind_force
+    thrust = torch.hypot(horizontal, F[..., 2])
+    tilt = torch.rad2deg(torch.atan2(horizontal, F[..., 2]))
     return thrust, tilt
 
 
-def peak_reach(acc: torch.Tensor, vel: torch.Tensor, vehicle: VehicleParams = SIH_QUADX):
+def peak_reach(acc: torch.Tensor, vel: torch.Tensor, vehicle: VehicleParams = SIH_QUADX,
+               wind_force: float = 0.0):
     """``(peak thrust (B,) N, peak tilt (B,) deg)`` over the N samples of (B, N, 3) world-NED
-    accelerations and velocities, e.g. a task batch's ``ref[..., layout.R_A]`` / ``R_V``."""
-    thrust, tilt = thrust_tilt(acc.double(), vel.double(), vehicle)
+    accelerations and velocities, e.g. a task batch's ``ref[..., layout.R_A]`` / ``R_V``, with
+    ``wind_force`` N in reserve (see :func:`thrust_tilt`)."""
+    thrust, tilt = thrust_tilt(acc.double(), vel.double(), vehicle, wind_force)
     return thrust.amax(-1), tilt.amax(-1)
 
 
@@ -127,10 +148,11 @@ def _per_task(name, value, unit, strict):
 
 
 def curve_reach(kind: str, speed, size, vehicle: VehicleParams = SIH_QUADX, n_samples: int = N_SAMPLES,
-                **curve) -> Tuple[torch.Tensor, torch.Tensor]:
+                wind_force: float = 0.0, **curve) -> Tuple[torch.Tensor, torch.Tensor]:
     """``(peak thrust (B,) N, peak tilt (B,) deg)`` over one period of the closed curve ``kind``
-    at mean speed ``speed`` (m/s) and size ``size`` (m) (numbers or (B,) tensors); ``curve``:
-    the curve's other parameters (e.g. ``width``, ``tilt``, ``height``, see ``periodic.py``)."""
+    at mean speed ``speed`` (m/s) and size ``size`` (m) (numbers or (B,) tensors), with
+    ``wind_force`` N in reserve (see :func:`thrust_tilt`); ``curve``: the curve's other
+    parameters (e.g. ``width``, ``tilt``, ``height``, see ``periodic.py``)."""
     _check_kind(kind)
     if isinstance(n_samples, bool) or not isinstance(n_samples, int) or n_samples < 8:
         raise ValueError(f"reach.n_samples must be an int >= 8, got {n_samples!r}")
@@ -148,7 +170,7 @@ def curve_reach(kind: str, speed, size, vehicle: VehicleParams = SIH_QUADX, n_sa
         s = sample_trajectory(kind, v, 1.0, 1, size=a, phase=theta, **curve)
         acc.append(s.acc[:, 0])
         vel.append(s.vel[:, 0])
-    thrust, tilt = thrust_tilt(torch.stack(acc), torch.stack(vel), vehicle)
+    thrust, tilt = thrust_tilt(torch.stack(acc), torch.stack(vel), vehicle, wind_force)
     return _periodic_peak(thrust), _periodic_peak(tilt)
 
 
@@ -166,26 +188,28 @@ def flyable_sizes(kind: str, speeds, vehicle: VehicleParams = SIH_QUADX, size=2.
     nominal = _per_task("size", size, "m", strict=True)
     if nominal.numel() not in (1, speeds.numel()):
         raise ValueError(f"reach: speed ({speeds.numel()}) and size ({nominal.numel()}) must have one entry per task")
+    D = limits.wind_force
     pairs = torch.stack((speeds, nominal.expand(speeds.numel())), -1)
     pairs, inverse = torch.unique(pairs, dim=0, return_inverse=True)   # the grid repeats each cell per seed
     v, lo = pairs[:, 0], pairs[:, 1]
 
     def ok(v, s):
-        return limits.within(*curve_reach(kind, v, s, vehicle, n_samples, **curve), vehicle)
+        return limits.within(*curve_reach(kind, v, s, vehicle, n_samples, D, **curve), vehicle)
 
     out = lo.clone()
     need = (~ok(v, lo)).nonzero()[:, 0]
     if need.numel():
         v, lo = v[need], lo[need]
         far = lo * MAX_GROWTH
-        f_far, t_far = curve_reach(kind, v, far, vehicle, n_samples, **curve)
+        f_far, t_far = curve_reach(kind, v, far, vehicle, n_samples, D, **curve)
         never = ~limits.within(f_far, t_far, vehicle)
         if bool(never.any()):
             j = int(never.nonzero()[0])
             raise ValueError(
                 f"reach.speed {float(v[j]):g} m/s: a {kind} asks {float(f_far[j]):.1f} N and {float(t_far[j]):.1f} deg "
                 f"of vehicle {vehicle.name} even at {MAX_GROWTH:g} x its size (weight and drag of "
-                f"{vehicle.drag:g} N/(m/s) alone), beyond {limits.thrust_limit(vehicle):.1f} N "
+                f"{vehicle.drag:g} N/(m/s) alone{f', {D:g} N of horizontal wind in reserve' if D else ''}), "
+                f"beyond {limits.thrust_limit(vehicle):.1f} N "
                 f"({limits.thrust_fraction:g} of 4 x {vehicle.max_rotor_thrust:g} N) or {limits.tilt_max_deg:g} deg")
         # double from the nominal size to the first flyable one (at most log2(MAX_GROWTH) steps),
         # then bisect between it and the last size that was not
