@@ -8,14 +8,15 @@ Prints median / p90 / p99 milliseconds per tick of
   the setpoint conversion and the SET_ATTITUDE_TARGET encoding) against a stand-in link,
   as ``tests/test_bridge_coasting.py`` drives it, in rates mode;
 
-each with the torch modules (``engine=torch``) and the float64 numpy path
-(``engine=numpy``, ``metatune_torch.online_fast``), on a 4 m/s circle flown on the
-evaluation plant (the plant's step is not timed). Then the cost of decoding one second of
-PX4 v1.16's offboard-link telemetry (``px4_bridge.peer.telemetry.PX4_STREAMS``: ~29 types,
-~520 messages/s) in pymavlink, everything vs only what the bridge uses
-(``link.WANTED``, the link's pre-parse filter).
+each with the torch modules (``engine=torch``) and the C++ step generated from them
+(``engine=cpp``, ``metatune_torch.step_codegen``, float64, called through ctypes), on a 4 m/s
+circle flown on the evaluation plant (the plant's step is not timed). Then the cost of
+decoding one second of PX4 v1.16's offboard-link telemetry
+(``px4_bridge.peer.telemetry.PX4_STREAMS``: ~29 types, ~520 messages/s) in pymavlink,
+everything vs only what the bridge uses (``link.WANTED``, the link's pre-parse filter). The
+last line puts the engines' median tick costs side by side, in µs.
 
-    python benchmarks/bridge_tick.py [--ticks 2000] [--engines torch,numpy]
+    python benchmarks/bridge_tick.py [--ticks 2000] [--engines torch,cpp]
 """
 from __future__ import annotations
 
@@ -140,21 +141,31 @@ def fmt(a):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--ticks", type=int, default=2000)
-    ap.add_argument("--engines", default="torch,numpy")
+    ap.add_argument("--engines", default="torch,cpp")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     arts = artefacts()
+    medians = {}  # (engine, artefact, what) -> median µs
     for engine in a.engines.split(","):
         for name, art in arts.items():
-            print(f"{engine:5s} {name:6s} OnlineController.step  {fmt(fly(art, engine, a.ticks, False))}")
-            print(f"{engine:5s} {name:6s} OffboardLoop._tick     {fmt(fly(art, engine, a.ticks, True))}")
+            for what, whole in (("step", False), ("tick", True)):
+                t = fly(art, engine, a.ticks, whole)
+                medians[engine, name, what] = float(np.median(t)) * 1e6
+                label = "OffboardLoop._tick   " if whole else "OnlineController.step"
+                print(f"{engine:5s} {name:6s} {label}  {fmt(t)}")
     try:
         rate, res = telemetry_decode()
     except ImportError as e:  # before the link's filter existed
         print(f"telemetry decode: not measured ({e})")
-        return
-    for k, (cpu, got) in res.items():
-        print(f"telemetry decode ({k:6s}): {rate:.0f} msg/s in, {got:.0f} decoded/s, {cpu * 100:.1f} % of a core")
+    else:
+        for k, (cpu, got) in res.items():
+            print(f"telemetry decode ({k:6s}): {rate:.0f} msg/s in, {got:.0f} decoded/s, {cpu * 100:.1f} % of a core")
+    parts = []
+    for name in arts:
+        for what in ("step", "tick"):
+            cells = " / ".join(f"{e} {medians[e, name, what]:.0f}" for e in a.engines.split(","))
+            parts.append(f"{name} {what} {cells}")
+    print("median µs (" + " vs ".join(a.engines.split(",")) + "): " + "; ".join(parts))
 
 
 if __name__ == "__main__":

@@ -262,15 +262,9 @@ class CompiledEngine:
                                f"{first}); use path='eager' instead") from e
 
     def _lane_graph(self, fn, args, fm):
-        """``fn(loop, *args)`` traced (batch-first, at ``_B_TRACE`` tasks) and rewritten to lanes,
-        traced again on the feature-major ``fm``; raises NotLanes where the rewrite does not fit."""
-        from torch.fx.experimental.proxy_tensor import make_fx
-
+        """``fn(loop, *args)`` as a lane graph (:func:`lane_graph`)."""
         loop = self.loop
-        wide = [torch.empty(_B_TRACE, *a.shape[1:], dtype=a.dtype, device=a.device) for a in args]
-        gm = make_fx(torch.func.functionalize(lambda *a: fn(loop, *a), remove="mutations_and_views"),
-                     tracing_mode="fake", _allow_non_fake_inputs=True)(*wide)
-        return make_fx(lanes(gm, _B_TRACE), tracing_mode="fake", _allow_non_fake_inputs=True)(*fm)
+        return lane_graph(lambda *a: fn(loop, *a), args, fm)
 
     def _compile_lanes(self, fn, args, fm):
         from torch._inductor.compile_fx import compile_fx
@@ -458,6 +452,22 @@ def _series(t):
     if t.dim() == 2:
         return (t, 0, t.stride(1), t.stride(0), None)
     return (t[:, 0], t.stride(1), t.stride(2), t.stride(0), None)
+
+
+def lane_graph(fn, args, fm=None):
+    """``fn(*args)`` traced (batch-first, at ``_B_TRACE`` tasks, functionalised) and rewritten
+    to lanes (:mod:`.compiled_lanes`), traced again on the feature-major ``fm`` (default: the
+    ``(n, B)`` copies of ``args``): a graph of pointwise ops on ``(B,)`` rows, the input of
+    both C++ writers (:mod:`.sweep_kernel`, :mod:`.step_codegen`). Raises NotLanes where the
+    rewrite does not fit. Callers wrap it in :class:`_UnrollSmallMatmuls` and call ``fn``
+    once eagerly first (modules cache constant tensors on first use, which the trace bakes in)."""
+    from torch.fx.experimental.proxy_tensor import make_fx
+
+    fm = [_fm(a) for a in args] if fm is None else fm
+    wide = [torch.empty(_B_TRACE, *a.shape[1:], dtype=a.dtype, device=a.device) for a in args]
+    gm = make_fx(torch.func.functionalize(fn, remove="mutations_and_views"),
+                 tracing_mode="fake", _allow_non_fake_inputs=True)(*wide)
+    return make_fx(lanes(gm, _B_TRACE), tracing_mode="fake", _allow_non_fake_inputs=True)(*fm)
 
 
 def _fm(t):

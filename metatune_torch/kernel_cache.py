@@ -181,16 +181,22 @@ def verified(folder: str, key: str) -> bool:
     return want is not None and _own_file_digest(os.path.join(folder, f"{key}.so")) == want
 
 
-def build_and_load(folder: str, key: str, source: str, cxx: str, flags):
+def build_and_load(folder: str, key: str, source: str, cxx: str, flags, headers=None):
     """Compile ``source`` with ``cxx flags``, load it, and cache it as ``<key>.so`` in
     ``folder`` with its digest in ``<key>.sha256``: both written in a private temporary
     directory there and moved into place with ``os.replace`` (atomic; the library first, so
     a reader in between sees a mismatch and builds too, never a wrong library passing).
-    What is loaded is the file this call compiled, before anyone else could touch it."""
+    What is loaded is the file this call compiled, before anyone else could touch it.
+    ``headers``: ``{file name: text}`` written beside the source (the files it includes)."""
     import ctypes
 
     with tempfile.TemporaryDirectory(dir=folder) as tmp:
         cpp, so = os.path.join(tmp, "kernel.cpp"), os.path.join(tmp, "kernel.so")
+        for name, text in (headers or {}).items():
+            if os.path.basename(name) != name:
+                raise ValueError(f"a header name must be a plain file name, got {name!r}")
+            with open(os.path.join(tmp, name), "w") as f:
+                f.write(text)
         with open(cpp, "w") as f:
             f.write(source)
         res = subprocess.run([cxx, *flags, cpp, "-o", so], capture_output=True, text=True)
@@ -209,11 +215,11 @@ def build_and_load(folder: str, key: str, source: str, cxx: str, flags):
     return lib
 
 
-def load_library(key: str, source: str, cxx: str, flags, folder: str = None):
+def load_library(key: str, source: str, cxx: str, flags, folder: str = None, headers=None):
     """The ``ctypes.CDLL`` of ``source`` compiled with ``cxx flags``, cached as ``<key>.so``
     in ``folder`` (default :func:`cache_dir`; checked with :func:`private_dir`): loaded if
-    :func:`verified`, else rebuilt (:func:`build_and_load`). ``key`` must identify source,
-    compiler, flags and machine (the caller's hash)."""
+    :func:`verified`, else rebuilt (:func:`build_and_load`; ``headers`` as there). ``key``
+    must identify source, headers, compiler, flags and machine (the caller's hash)."""
     import ctypes
 
     folder = cache_dir() if folder is None else private_dir(folder)
@@ -222,4 +228,4 @@ def load_library(key: str, source: str, cxx: str, flags, folder: str = None):
         return ctypes.CDLL(so)
     if os.path.lexists(so):
         log.warning("compiled kernel %s does not match the digest its build recorded: not loaded, rebuilt", so)
-    return build_and_load(folder, key, source, cxx, flags)
+    return build_and_load(folder, key, source, cxx, flags, headers)

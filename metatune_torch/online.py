@@ -17,33 +17,42 @@ Divergence: a vehicle whose estimate ``x̂`` or command ``u`` stops being finite
 that blew up, a plant far outside the model) is *diverged* (``diverged``, (B,) bool, sticky):
 from that tick on its command is NaN, which every backend reports as a ``crash`` (the sim's
 non-finite-command check, the PX4 bridge's ``Diverged``), and the other vehicles fly on. No
-engine raises on it: the one-vehicle float path, where a huge finite rate overflows
-``(h Ω)²`` to inf and ``math.sin(inf)`` is a "math domain error", stops computing that
-vehicle instead.
+engine raises on it (a huge finite rate overflows ``(h Ω)²`` to inf, whose sin is NaN).
 
-``engine``: ``"torch"`` steps those modules; ``"numpy"`` evaluates the same maps in float64
-numpy (``online_fast.FastLoop``: equal to round-off, ~10x cheaper per tick at B = 1, where
-torch's per-op dispatch is nearly the whole cost); ``"auto"`` (default) takes numpy where it
-applies (float64 on the CPU, the built-in observer and controller). Either way ``xh``, ``u``
-and ``gains`` are torch tensors (with numpy, CPU views of the arrays the step computed) and
-the policy is the torch module.
+``engine``: ``"torch"`` steps those modules; ``"cpp"`` runs the same maps as C++ generated
+from them (:mod:`.step_codegen`: the traced torch step written as scalar C++, built with g++
+once and cached, called through ctypes; equal to round-off, several times cheaper per tick at
+B = 1, where torch's per-op dispatch is nearly the whole cost; B > 1 loops over the vehicles
+in C); ``"auto"`` (default) takes cpp where it applies (float64 on the CPU, the built-in
+observer and controller, a C++ compiler on PATH). Either way ``xh``, ``u`` and ``gains`` are
+torch tensors and the policy is the torch module. The cpp engine also keeps the desired
+attitude of the last step (``desired``, (B,3,3) numpy, ``GeometricController.desired``), so an
+attitude setpoint needs no second evaluation. In the C++ step a diverging estimate overflows
+to inf and its sin/cos/sqrt give NaN (no exception, no trap, where Python's ``math.sin(inf)``
+raised "math domain error"): the step reports the vehicle, its command is NaN, and a diverged
+vehicle is not computed again (its estimate stays as it was when it diverged).
 """
 from __future__ import annotations
 
-import math
 from typing import Optional
 
-import numpy as np
 import torch
 
 from . import layout as L
 from .artefact import Artefact
 from .closed_loop import flight_modules
+from .controller import GeometricController
 from .gain_sources import PolicyGains, rate_limit_steps, schedule_index
-from .online_fast import FastLoop, as_array, supported
+from .observer import ExtendedStateObserver
 from .reference import initial_estimate
+from .step_codegen import CONTROL, OBSERVE, FlownStep, compiler_available
 
-ENGINES = ("auto", "torch", "numpy")
+ENGINES = ("auto", "torch", "cpp")
+
+
+def _builtin(observer, controller) -> bool:
+    """Whether these are the package's own modules (what ``engine="auto"`` generates C++ for)."""
+    return type(observer) is ExtendedStateObserver and type(controller) is GeometricController
 
 
 class OnlineController:
@@ -57,12 +66,15 @@ class OnlineController:
         self.dtype, self.device = dtype, device
         self.observer, self.controller, rate_limit = flight_modules(artefact.vehicle, artefact.dt, artefact.eso,
                                                                     getattr(artefact, "loop", {}))
-        fast_ok = dtype == torch.float64 and torch.device(device or "cpu").type == "cpu" and \
-            supported(self.observer, self.controller)
-        if engine == "numpy" and not fast_ok:
-            raise ValueError("engine='numpy' needs dtype float64 on the CPU and the built-in observer/controller")
-        self.engine = "numpy" if (engine == "numpy" or (engine == "auto" and fast_ok)) else "torch"
-        self.fast = FastLoop(self.observer, self.controller) if self.engine == "numpy" else None
+        cpp_ok = dtype == torch.float64 and torch.device(device or "cpu").type == "cpu"
+        if engine == "cpp" and not cpp_ok:
+            raise ValueError("engine='cpp' needs dtype float64 on the CPU")
+        if engine == "auto":
+            engine = "cpp" if cpp_ok and _builtin(self.observer, self.controller) and compiler_available() else "torch"
+        self.engine = engine
+        self.cpp = None
+        if engine == "cpp":  # a module the generator cannot express raises here, never flies on torch silently
+            self.cpp = FlownStep.of(self.observer, self.controller, torch.float64)
         if artefact.policy is not None:
             self.policy = artefact.policy.to(dtype=dtype, device=device)
             self.source = PolicyGains(self.policy, artefact.features, artefact.period_steps,
@@ -79,11 +91,8 @@ class OnlineController:
     def reset(self, xh0: Optional[torch.Tensor] = None):
         self.k, self.xh, self.u, self.gains = 0, xh0, None, None
         self.diverged = torch.zeros(self.B, dtype=torch.bool)  # (B,) CPU: estimate or command went non-finite
-        self._diverged1 = False  # diverged[0] as a Python bool, for the one-vehicle float path
         self._skip_observe = False
-        self.desired = None  # numpy engine: R_d of the last step (GeometricController.desired;
-        #                      (B,3,3) array, or a row-major 9-list for one vehicle)
-        self._lists = {}
+        self.desired = None  # cpp engine: R_d of the last step (GeometricController.desired), (B,3,3) numpy
 
     def resync(self, y: torch.Tensor, v: torch.Tensor):
         """Put the observer's kinematic states on the measurement ``y`` (B,15) and velocity
@@ -99,7 +108,6 @@ class OnlineController:
         xh[:, L.XH_P], xh[:, L.XH_R], xh[:, L.XH_W] = y[:, L.Y_P], y[:, L.Y_R], y[:, L.Y_W]
         xh[:, L.XH_V] = v
         self.xh, self._skip_observe = xh, True
-        self._lists.pop("xh", None)
 
     def initial_estimate(self, y: torch.Tensor, v0: Optional[torch.Tensor] = None,
                          a0: Optional[torch.Tensor] = None) -> torch.Tensor:
@@ -118,8 +126,8 @@ class OnlineController:
         ``y = None``: no usable measurement this tick (telemetry late or lost): the ESO
         *coasts* on its nominal model (``observer.predicted_measurement``) instead of being
         corrected towards a stale sample, which it would read as a disturbance."""
-        if self.fast is not None:
-            return self._step_fast(y, r, task_k)
+        if self.cpp is not None:
+            return self._step_cpp(y, r, task_k)
         if y is None:
             if self.xh is None:
                 raise ValueError("the first tick needs a measurement (y=None only after the observer started)")
@@ -142,87 +150,44 @@ class OnlineController:
             u = u.masked_fill(self.diverged.to(u.device)[:, None], float("nan"))
         return u
 
-    def _step_fast(self, y, r, task_k):
-        """:meth:`step` with ``online_fast.FastLoop`` in place of the torch modules (plain
-        floats for one vehicle, numpy arrays for B > 1)."""
-        if self.B == 1 and (y is None or y.shape[0] == 1):
-            return self._step_one(y, r, task_k)
-        fast = self.fast
-        if y is None:
-            if self.xh is None:
-                raise ValueError("the first tick needs a measurement (y=None only after the observer started)")
-            y_np = fast.predicted_measurement(as_array(self.xh))
-            y = torch.from_numpy(y_np)
-        else:
-            y_np = as_array(y)
-        with np.errstate(all="ignore"):  # a diverged vehicle's inf/NaN is caught below, not warned about
-            if self.xh is None:
-                self.xh = self.initial_estimate(y, r[:, L.R_V], r[:, L.R_A])
-            elif self.u is not None and not self._skip_observe:
-                self.xh = torch.from_numpy(fast.observe(as_array(self.xh), as_array(self.u), y_np,
-                                                        as_array(self.gains[:, L.G_PSI])))
-            self._skip_observe = False
-            self.gains = self._gains(y, r, task_k)
-            u, self.desired = fast.control(as_array(self.xh), as_array(r), as_array(self.gains[:, L.G_THETA]))
-            finite = np.isfinite(as_array(self.xh)).all(-1) & np.isfinite(u).all(-1)
-        self.u = self._guard(torch.from_numpy(finite), torch.from_numpy(u))
-        self.k += 1
-        return self.u
-
-    def _as_list(self, name, t):
-        """``t[0]`` as a list of floats, cached while ``t`` is the tensor this step made."""
-        c = self._lists.get(name)
-        if c is not None and c[0] is t:
-            return c[1]
-        v = t[0].tolist()
-        self._lists[name] = (t, v)
-        return v
-
-    def _step_one(self, y, r, task_k):
-        if self._diverged1:  # nothing of a diverged estimate is worth computing
-            self.k += 1
-            return self.u
-        try:
-            return self._step_one_float(y, r, task_k)
-        except (ArithmeticError, ValueError) as e:
-            # overflow (float ** raises) or math.sin/cos/sqrt of an inf that a diverging
-            # estimate reached; any other ValueError is a bug and keeps its traceback
-            if isinstance(e, ValueError) and str(e) != "math domain error":
-                raise
-            return self._diverge_one()
-
-    def _diverge_one(self):
-        self.diverged[0] = self._diverged1 = True
-        self.u = torch.full((1, 4), float("nan"), dtype=torch.float64)
-        self._lists["u"] = (self.u, [float("nan")] * 4)
-        self.k += 1
-        return self.u
-
-    def _step_one_float(self, y, r, task_k):
-        fast = self.fast
-        if y is None:
-            if self.xh is None:
-                raise ValueError("the first tick needs a measurement (y=None only after the observer started)")
-            y1 = fast.predicted_measurement1(self._as_list("xh", self.xh))
-            y = torch.tensor([y1], dtype=torch.float64)
-        else:
-            y1 = y[0].tolist()
+    def _step_cpp(self, y, r, task_k):
+        """:meth:`step` with the generated C++ step (``step_codegen.FlownStep``) in place of the
+        torch modules: the same order, one C call per tick (two at a policy update, whose
+        features read the updated estimate between the observer and the controller). Fresh
+        output arrays each tick (a caller may hold the last ``xh`` / ``u``), viewed as tensors."""
+        B, cpp = self.B, self.cpp
+        if y is None and self.xh is None:
+            raise ValueError("the first tick needs a measurement (y=None only after the observer started)")
+        flags = 0
         if self.xh is None:
             self.xh = self.initial_estimate(y, r[:, L.R_V], r[:, L.R_A])
         elif self.u is not None and not self._skip_observe:
-            xh1 = fast.observe1(self._as_list("xh", self.xh), self._as_list("u", self.u), y1,
-                                self._as_list("gains", self.gains)[12:18])
-            self.xh = torch.tensor([xh1], dtype=torch.float64)
-            self._lists["xh"] = (self.xh, xh1)
+            flags = OBSERVE
         self._skip_observe = False
-        self.gains = self._gains(y, r, task_k)
-        xh1 = self._as_list("xh", self.xh)
-        u1, Rd = fast.control1(xh1, r[0].tolist(), self._as_list("gains", self.gains)[:12])
-        if not math.isfinite(sum(xh1) + sum(u1)):  # inf − inf and NaN are NaN; a sum past 1e308 is inf
-            return self._diverge_one()
-        self.u = torch.tensor([u1], dtype=torch.float64)
-        self._lists["u"] = (self.u, u1)
-        self.desired = Rd
+        xh_t, p_xh, _ = cpp.rows(self.xh, L.XH_DIM, B, contiguous=True)
+        _, p_u, _ = cpp.rows(self.u, L.U_DIM, B, contiguous=True)
+        y, p_y, s_y = cpp.rows(y, L.Y_DIM, B)
+        _, p_gp, s_gp = cpp.rows(self.gains, L.GAIN_DIM, B)
+        r, p_r, s_r = cpp.rows(r, L.REF_DIM, B)
+        f64 = torch.float64
+        xh, u = torch.empty(B, L.XH_DIM, dtype=f64), torch.empty(B, L.U_DIM, dtype=f64)
+        Rd = torch.empty(B, 3, 3, dtype=f64)
+        y_out = torch.empty(B, L.Y_DIM, dtype=f64) if y is None else None
+        p_yo = None if y_out is None else y_out.data_ptr()
+        p_x, p_uo, p_Rd, p_div = xh.data_ptr(), u.data_ptr(), Rd.data_ptr(), self.diverged.data_ptr()
+        if self.policy is not None and (self.k % self.art.period_steps == 0 or self.gains is None):
+            # the policy's features read this tick's estimate: observer, policy, then controller
+            cpp.call(B, p_xh, p_u, p_y, s_y, p_gp, s_gp, None, 0, None, 0, flags, p_x, None, None, p_yo, p_div)
+            self.xh = xh
+            gains, p_g, s_g = cpp.rows(self._gains(y_out if y is None else y, r, task_k), L.GAIN_DIM, B)
+            cpp.call(B, p_x, None, None, 0, None, 0, p_r, s_r, p_g, s_g, CONTROL, p_x, p_uo, p_Rd, None, p_div)
+        else:  # the gains do not depend on this tick's estimate (a schedule, or held)
+            gains, p_g, s_g = cpp.rows(self._gains(y, r, task_k), L.GAIN_DIM, B)
+            cpp.call(B, p_xh, p_u, p_y, s_y, p_gp, s_gp, p_r, s_r, p_g, s_g, flags | CONTROL, p_x, p_uo, p_Rd,
+                     p_yo, p_div)
+            self.xh = xh
+        del xh_t  # (kept alive through the calls: it may be a converted copy of self.xh)
+        self.gains, self.u, self.desired = gains, u, Rd.numpy()
         self.k += 1
         return self.u
 

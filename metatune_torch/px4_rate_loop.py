@@ -23,8 +23,8 @@ the companion's rate damping re-evaluated by PX4 on a fresher, filtered, noisy g
 How the training model carries it (:class:`PX4RatePlant`, a wrapper of the plant
 ``dynamics.QuadrotorDynamics``). The controller and the observer are *unchanged*: ``u_k =
 (f_k, τ_k)`` stays the companion's wrench exactly as ``online.OnlineController`` computes it
-in flight, and the ESO predicts with it, as it does in flight (``online.py`` and
-``online_fast.py`` need no change). What PX4 does between the companion's command and the
+in flight, and the ESO predicts with it, as it does in flight (``online.py`` and the C++
+step generated from these modules, ``step_codegen.py``, need no change). What PX4 does between the companion's command and the
 rotors is plant: ``PX4RatePlant.step(x, u, d, Ω̂, k_Ω, n_g)`` also reads the companion's side
 of the link, the estimate's body rate ``Ω̂_k`` that the setpoint adds, the current ``k_Ω``
 (from which PX4's gain is set at the first tick) and the gyro noise sample, so

@@ -57,13 +57,26 @@ def _lit(v, ctype):
 
 
 class _Emitter:
-    """Walks a lane graph (every value a (B,) row or a 0-d constant) and writes C++."""
+    """Walks a lane graph (every value a (B,) row or a 0-d constant) and writes C++.
 
-    def __init__(self, gm: torch.fx.GraphModule, dtype):
+    The op table (:meth:`expr`) is written against a small vocabulary that the code around
+    it defines: value types ``V`` (a number) and ``M`` (a truth value), ``splat``, ``VSQRT``,
+    ``VABS``, ``VMAX``/``VMIN`` (NaN-propagating), ``p_sin``/``p_cos``/``p_pow``, ``MTRUE``/
+    ``MFALSE``, and the C operators. Here they are AVX-512 vectors of the batch; the scalar
+    step (:mod:`.step_codegen`) defines them on plain numbers and overrides :meth:`load`
+    and :attr:`NOT` (the only spellings that differ), so both share this one table."""
+
+    NOT = "~"  # logical not of an ``M``: bitwise on vector masks (``!`` on a scalar bool)
+
+    def __init__(self, gm: torch.fx.GraphModule, dtype, ctype=None):
         self.gm, self.dtype = gm, dtype
-        self.ctype = _VEC[dtype][0]
+        self.ctype = ctype or _VEC[dtype][0]  # the C++ type literals are cast to
         self.lines, self.names, self.n = [], {}, 0
         self.uses = {"sin": False, "cos": False, "pow": False}
+
+    def load(self, row):
+        """The expression reading input row ``row`` (index into the kernel's row table)."""
+        return f"LD(I[{row}] + b, km)"
 
     def fresh(self):
         self.n += 1
@@ -102,7 +115,7 @@ class _Emitter:
                 first, nrows = next(ph)
                 rows[node] = (first, nrows)
                 if node.meta["val"].dim() == 1:  # a (B,) input: its one row
-                    self.names[node] = self.emit(f"LD(I[{first}] + b, km)")
+                    self.names[node] = self.emit(self.load(first))
             elif node.op == "output":
                 r = 0
                 for v in node.args[0]:
@@ -136,7 +149,7 @@ class _Emitter:
             src = a[0]
             if src.op == "call_function" and src.target is aten.unbind.int:
                 first, nrows = rows[src.args[0]]
-                self.names[node] = self.emit(f"LD(I[{first + a[1]}] + b, km)")
+                self.names[node] = self.emit(self.load(first + a[1]))
                 return
             raise NotLanes("getitem of a computed value")
         if t in (aten.stack.default, aten.view.default, aten.expand.default) and node.meta["val"].dim() != 1 \
@@ -232,7 +245,7 @@ class _Emitter:
             return (f"(VABS({w}) < splat(0.5) ? {s} + {w} * ({e} - {s}) "
                     f": {e} - ({e} - {s}) * (splat(1) - {w}))")
         if name == "logical_not" or name == "bitwise_not" and self.kind(a[0]) == "M":
-            return f"(~{o(a[0])})"
+            return f"({self.NOT}{o(a[0])})"
         raise NotLanes(f"op {t} has no C++ form here")
 
 

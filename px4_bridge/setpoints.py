@@ -35,7 +35,7 @@ def desired_attitude(controller, xh: torch.Tensor, r: torch.Tensor, theta: torch
 
 def attitude_setpoint(controller, xh, r, theta, u, vehicle, Rd=None) -> tuple:
     """``(q (w,x,y,z), thrust 0..1)`` for type_mask 7; ``Rd``: the step's own R_d if it kept it
-    (``OnlineController.desired``, numpy engine: the same map, not recomputed)."""
+    (``OnlineController.desired``, cpp engine: the same map, not recomputed)."""
     Rd = desired_attitude(controller, xh, r, theta) if Rd is None else np.asarray(Rd, np.float64).reshape(-1, 3, 3)[0]
     return R_to_quat(Rd), thrust_to_normalised(float(u[0, 0]), vehicle)
 

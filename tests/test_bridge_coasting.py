@@ -144,7 +144,7 @@ def test_resync_puts_the_states_on_the_sample_and_skips_one_update():
     r, f = tasks.ref[:, 0], tasks.task_features[:, 0]
     x = tasks.x0[:, :L.X_BODY_DIM]
     y = torch.cat((x[:, 0:3], x[:, 6:15], x[:, 15:18]), -1)
-    for engine in ("torch", "numpy"):
+    for engine in ("torch", "cpp"):
         ctl = OnlineController(art, 1, engine=engine)
         with pytest.raises(ValueError, match="running observer"):
             ctl.resync(y, x[:, 3:6])

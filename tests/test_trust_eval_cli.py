@@ -4,7 +4,8 @@
    grid too large for memory) is one line naming grid.<field> and the accepted range, exit 2,
    before anything flies;
 7  a flight whose controller diverges to inf (it raised "math domain error" in the one-vehicle
-   float path of online_fast) is a ``crash`` row and the rest of the grid flies, in both engines;
+   float path of the numpy engine this package had; the generated C++ step gets NaN there) is
+   a ``crash`` row and the rest of the grid flies, in both engines;
 8  every artefact field is validated at load (loop.limits out of range / unknown / a list,
    dt = 1e9, a mode that is not train.py's or does not fit the file);
 9  a policy's declared sizes are checked against its tensors before any module is built;
@@ -88,8 +89,8 @@ def arts(tmp_path_factory):
     rewritten ones. ``diverging``: the fixed gains with the model of a 1e-4 kg·m² airframe and
     an ESO that predicts with the raw command (``eso_saturation: false``, as artefacts from
     before that setting fly): on the SIH quad-X its body-rate estimate blows up within ~60
-    ticks (to 1e200 rad/s: squaring h·Ω then overflows, and the float path's math.sin(inf)
-    raised "math domain error")."""
+    ticks (to 1e200 rad/s: squaring h·Ω then overflows, whose sin is NaN in the C++ step, where
+    the numpy engine's float path raised "math domain error")."""
     d = tmp_path_factory.mktemp("artefacts")
     loop = loop_settings(ClosedLoop.default())
     fixed, pol = d / "fixed.pt", d / "policy.pt"
@@ -228,8 +229,8 @@ def test_a_speed_the_vehicle_cannot_fly_names_the_range_it_can(monkeypatch):
 
 def test_cli_diverging_flight_is_a_crash_row_in_both_engines_and_the_grid_flies_on(arts, tmp_path):
     """Items 7, 10, 11: the diverging artefact as the policy, two cells flown one after the
-    other, once on the float64 numpy engine (one vehicle: the float path that raised "math
-    domain error") and once on the torch engine (float32). Every policy flight is a crash row,
+    other, once on the float64 cpp engine (one vehicle: where the numpy engine's float path
+    raised "math domain error") and once on the torch engine (float32). Every policy flight is a crash row,
     the baseline's are ok, the second cell flies after the first crashed; no flight of the
     policy flew ok, so each job exits 1 saying so, and so does the multirun."""
     r = _evaluate(["-m", f"policy={arts['diverging']}", "backend.dtype=float64,float32",
@@ -300,10 +301,10 @@ def test_cli_every_flight_aborted_exits_1_with_one_line_and_the_report(tmp_path)
 
 
 @pytest.mark.parametrize("dtype,batch", [(torch.float64, 1), (torch.float64, 2), (torch.float32, 1),
-                                         (torch.float32, 2)], ids=["float-path", "numpy", "torch-B1", "torch-B2"])
+                                         (torch.float32, 2)], ids=["cpp-B1", "cpp-B2", "torch-B1", "torch-B2"])
 def test_divergence_is_a_crash_in_every_engine(arts, dtype, batch):
-    """Every engine of OnlineController (float64: the one-vehicle float path and the batched
-    numpy one; float32: torch) flies the diverging artefact to a crash without raising."""
+    """Every engine of OnlineController (float64: the generated C++ step, one vehicle and a
+    loop over two; float32: torch) flies the diverging artefact to a crash without raising."""
     from metatune_torch.evaluation.grid import cell_tasks
     art = load_artefact(arts["diverging"])
     tasks = cell_tasks([(2.0, 0, "circle_2d")], list(range(batch)), 100, 0.005)
@@ -312,10 +313,10 @@ def test_divergence_is_a_crash_in_every_engine(arts, dtype, batch):
     assert bool(torch.isfinite(fl.pos).all())           # the plant froze the crashed vehicles, finite
 
 
-@pytest.mark.parametrize("engine,batch", [("numpy", 1), ("numpy", 2), ("torch", 2)])
+@pytest.mark.parametrize("engine,batch", [("cpp", 1), ("cpp", 2), ("torch", 2)])
 def test_an_estimate_at_1e170_rad_s_marks_only_that_vehicle_diverged(engine, batch):
-    """White-box: an ESO whose body-rate estimate has reached 1e170 rad/s. (h·Ω)² overflows;
-    the float path's math.sin(inf) was the "math domain error". Now that vehicle's command is
+    """White-box: an ESO whose body-rate estimate has reached 1e170 rad/s. (h·Ω)² overflows
+    (the numpy engine's float path then raised "math domain error" on math.sin(inf)). Now that vehicle's command is
     NaN (and stays so), ``diverged`` says which, and the other vehicle flies on."""
     art = Artefact(mode="adj_fixed", vehicle=SIH_QUADX, dt=0.005, gains=torch.tensor(DEFAULT_GAINS))
     ctrl = OnlineController(art, batch, n_steps=10, engine=engine)
@@ -328,7 +329,6 @@ def test_an_estimate_at_1e170_rad_s_marks_only_that_vehicle_diverged(engine, bat
     xh = ctrl.xh.clone()
     xh[0, L.XH_W] = 1e170
     ctrl.xh = xh
-    ctrl._lists.clear()
     for _ in range(3):
         u = ctrl.step(y, r)
         assert bool(torch.isnan(u[0]).all())
