@@ -41,11 +41,14 @@ for raises :class:`StepCodegenError` (never a silent fall-back).
 from __future__ import annotations
 
 import ctypes
+import dataclasses
+import functools
 import hashlib
 import logging
 import os
 import platform
 import shutil
+import sys
 import time
 
 import numpy as np
@@ -53,7 +56,7 @@ import torch
 
 from . import layout as L
 from .compiled_lanes import NotLanes
-from .kernel_cache import load_library
+from .kernel_cache import cache_dir, load_library, verified
 from .sweep_kernel import _Emitter
 
 log = logging.getLogger(__name__)
@@ -184,8 +187,9 @@ def _function(name, gm, ins, outs) -> str:
 
 def _describe(observer, controller) -> str:
     """What the source bakes in, for its header comment (one item a line)."""
-    v = observer.vehicle
-    lines = [f"observer   {type(observer).__name__}: dt {observer.dt} s, shape {observer.shape}, "
+    v = getattr(observer, "vehicle", "?")
+    lines = [f"observer   {type(observer).__name__}: dt {getattr(observer, 'dt', '?')} s, "
+             f"shape {getattr(observer, 'shape', '?')}, "
              f"motor lag a_n {getattr(observer, 'a_n', '?')}, saturation {getattr(observer, 'saturation', '?')}",
              f"controller {type(controller).__name__}: limits {getattr(controller, 'limits', '?')}",
              f"vehicle    {v}"]
@@ -264,8 +268,8 @@ constexpr bool MTRUE = true, MFALSE = false;
 template <typename V> inline V VSQRT(V a) {{ return std::sqrt(a); }}
 template <typename V> inline V VABS(V a) {{ return std::fabs(a); }}
 // torch.maximum/minimum: a NaN operand is the result
-template <typename V> inline V VMAX(V a, V b) {{ V m = a > b ? a : b; m = b != b ? b : m; return a != a ? a : m; }}
-template <typename V> inline V VMIN(V a, V b) {{ V m = a < b ? a : b; m = b != b ? b : m; return a != a ? a : m; }}
+template <typename V> inline V VMAX(V a, V b) {{ return std::isnan(a) ? a : std::isnan(b) ? b : a > b ? a : b; }}
+template <typename V> inline V VMIN(V a, V b) {{ return std::isnan(a) ? a : std::isnan(b) ? b : a < b ? a : b; }}
 template <typename V> inline V p_sin(V a) {{ return std::sin(a); }}
 template <typename V> inline V p_cos(V a) {{ return std::cos(a); }}
 template <typename V> inline V p_pow(V a, V b) {{ return std::pow(a, b); }}
@@ -424,20 +428,71 @@ _P, _I = ctypes.c_void_p, ctypes.c_int64
 _BUILT = {}   # this process's built steps, by the modules' configuration (generating one takes seconds)
 
 
+def _plain(v):
+    """``repr`` of a value made only of numbers, strings, tuples and dataclasses of those;
+    TypeError for anything else (an object whose identity, not value, would be its key)."""
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return repr(v)
+    if isinstance(v, (tuple, list)):
+        return "(" + ", ".join(_plain(e) for e in v) + ")"
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return type(v).__qualname__ + _plain(tuple(getattr(v, f.name) for f in dataclasses.fields(v)))
+    raise TypeError(type(v).__name__)
+
+
+@functools.lru_cache(maxsize=1)
+def _package_digest() -> str:
+    """SHA-256 of this package's own modules (the code a generated source comes from)."""
+    h = hashlib.sha256()
+    here = os.path.dirname(os.path.abspath(__file__))
+    for name in sorted(os.listdir(here)):
+        if name.endswith(".py"):
+            with open(os.path.join(here, name), "rb") as f:
+                h.update(name.encode() + b"\0" + f.read())
+    return h.hexdigest()
+
+
+def _config_key(observer, controller):
+    """What the generated source of the package's own modules depends on, known without
+    generating it (their public attributes, this package's code, torch), or None (other
+    module types, or attributes that are not plain values): then the source itself is the key."""
+    from .controller import GeometricController
+    from .observer import ExtendedStateObserver
+
+    if type(observer) is not ExtendedStateObserver or type(controller) is not GeometricController:
+        return None
+    try:
+        cfg = [_plain(sorted((k, v) for k, v in vars(m).items() if not k.startswith("_")))
+               for m in (observer, controller)]
+    except TypeError:
+        return None
+    return "\n".join((*cfg, torch.__version__, sys.version, _package_digest()))
+
+
 def _build(observer, controller):
     """``(header, source, ctypes library)`` of these modules' step, both precisions in one
-    library: generated, then built with g++ or loaded from the kernel cache."""
+    library, built with g++ or loaded from the kernel cache. For the package's own modules the
+    cache key is their configuration (:func:`_config_key`), so a cached library loads without
+    tracing (header and source then None: generated when asked for); else the source's hash."""
     cxx = compiler()
     if shutil.which(cxx) is None:
         raise RuntimeError(f"the generated C++ step needs a C++ compiler ({cxx!r} not found on PATH; "
                            "set CXX to choose one)")
+    # no -march=native: the key needs only the machine type (a cache dir shared across architectures)
+    build = (cxx, *CXXFLAGS, platform.machine())
+    config = _config_key(observer, controller)
+    folder = cache_dir()
+    if config is not None:
+        key = "step_" + hashlib.sha256("\n".join((config, *build)).encode()).hexdigest()[:32]
+        if verified(folder, key):
+            return None, None, ctypes.CDLL(os.path.join(folder, f"{key}.so"))
     t0 = time.perf_counter()
     header, source = step_sources(observer, controller)
     log.debug("flown step of %s + %s generated in %.1f s (%d lines)", type(observer).__name__,
               type(controller).__name__, time.perf_counter() - t0, source.count("\n"))
-    # no -march=native: the key needs only the machine type (a cache dir shared across architectures)
-    key = hashlib.sha256("\n".join((header, source, cxx, *CXXFLAGS, platform.machine())).encode())
-    lib = load_library("step_" + key.hexdigest()[:32], source, cxx, CXXFLAGS, headers={HEADER_NAME: header})
+    if config is None:
+        key = "step_" + hashlib.sha256("\n".join((header, source, *build)).encode()).hexdigest()[:32]
+    lib = load_library(key, source, cxx, CXXFLAGS, folder=folder, headers={HEADER_NAME: header})
     return header, source, lib
 
 
@@ -449,11 +504,29 @@ class FlownStep:
     def __init__(self, observer, controller, dtype=torch.float64, built=None):
         if dtype not in _CTYPES:
             raise ValueError(f"dtype must be float64 or float32, got {dtype}")
-        self.header, self.source, self.lib = built or _build(observer, controller)
+        self.observer, self.controller = observer, controller
+        built = built or _build(observer, controller)
+        self._sources, self.lib = built[:2], built[2]
         self.dtype = dtype
         self._batch = getattr(self.lib, f"mt_step_batch_{_CTYPES[dtype][1]}")
         self._batch.argtypes = [_I, _P, _P, _P, _I, _P, _I, _P, _I, _P, _I, ctypes.c_int, _P, _P, _P, _P, _P]
         self._batch.restype = _I
+
+    @property
+    def header(self) -> str:
+        """The generated header this library was built from (generated again if it was loaded
+        from the cache by configuration)."""
+        return self._generated()[0]
+
+    @property
+    def source(self) -> str:
+        """The generated C++ source this library was built from (see :attr:`header`)."""
+        return self._generated()[1]
+
+    def _generated(self):
+        if self._sources[0] is None:
+            self._sources = step_sources(self.observer, self.controller)
+        return self._sources
 
     @classmethod
     def of(cls, observer, controller, dtype=torch.float64):

@@ -258,7 +258,9 @@ def test_generated_pair_is_plain_cpp_that_builds_alone(tmp_path):
     assert 'extern "C"' in source and "mt_step_f64" in header and "mt_step_f32" in header
     cxx = sc.compiler()
     flags = ["-std=c++17", "-O2", "-ffp-contract=off"]
-    res = subprocess.run([cxx, *flags, "-Wall", "-Werror", "-fsyntax-only", cpp], capture_output=True, text=True)
+    strict = ["-Wall", "-Wextra", "-Wshadow", "-Wfloat-equal", "-Wdouble-promotion", "-Wpedantic", "-Wconversion",
+              "-Werror"]  # as a flight-controller build (PX4's) is strict
+    res = subprocess.run([cxx, *flags, *strict, "-fsyntax-only", cpp], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-3000:]
 
     # one tick of a hover-ish state through mt_step, from C (no C++ in the caller)
@@ -308,3 +310,28 @@ def test_generated_pair_is_plain_cpp_that_builds_alone(tmp_path):
     want = ctl.step(xh1, r, gains[:, L.G_THETA])[0].numpy()
     np.testing.assert_allclose(got[:, 0], want, rtol=0, atol=TOL)
     np.testing.assert_allclose(got[:, 1], want, rtol=F32["rtol"], atol=F32["atol"] * max(1.0, np.abs(want).max()))
+
+
+def test_a_built_step_loads_from_the_cache_without_tracing(tmp_path, monkeypatch):
+    """The package's own modules are keyed by their configuration: a second process (here: an
+    empty in-process table) loads the cached library without generating the source; the
+    source is still there when asked for, and a changed configuration is built anew."""
+    monkeypatch.setenv("METATUNE_KERNEL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(sc, "_BUILT", {})
+    obs, ctl = ExtendedStateObserver(SIH_QUADX, 0.005, saturation=True), GeometricController(SIH_QUADX)
+    first = sc.FlownStep.of(obs, ctl)
+    assert any(p.name.startswith("step_") and p.suffix == ".so" for p in (tmp_path / "cache").iterdir())
+    monkeypatch.setattr(sc, "_BUILT", {})
+    real = sc.step_sources
+    monkeypatch.setattr(sc, "step_sources", lambda *a, **k: pytest.fail("traced again"))
+    again = sc.FlownStep.of(ExtendedStateObserver(SIH_QUADX, 0.005, saturation=True), GeometricController(SIH_QUADX))
+    g = np.random.default_rng(6)
+    xh, r = _xh(g, 8), torch.zeros(8, L.REF_DIM, dtype=torch.float64)
+    theta = torch.as_tensor(np.asarray(DEFAULT_GAINS[:12]) * g.uniform(0.5, 2, (8, 12)))
+    np.testing.assert_allclose(sc.control(again, xh, r, theta)[0].numpy(), ctl.step(xh, r, theta).numpy(),
+                               rtol=0, atol=TOL)
+    monkeypatch.setattr(sc, "step_sources", real)
+    assert again.source == first.source and again.header == first.header
+    with pytest.raises(AssertionError):  # another limit: another library (it must trace)
+        monkeypatch.setattr(sc, "step_sources", lambda *a, **k: (_ for _ in ()).throw(AssertionError("traced")))
+        sc.FlownStep.of(obs, GeometricController(SIH_QUADX, ControllerLimits(tilt_max_deg=40.0)))

@@ -316,8 +316,8 @@ def test_divergence_is_a_crash_in_every_engine(arts, dtype, batch):
 @pytest.mark.parametrize("engine,batch", [("cpp", 1), ("cpp", 2), ("torch", 2)])
 def test_an_estimate_at_1e170_rad_s_marks_only_that_vehicle_diverged(engine, batch):
     """White-box: an ESO whose body-rate estimate has reached 1e170 rad/s. (h·Ω)² overflows
-    (the numpy engine's float path then raised "math domain error" on math.sin(inf)). Now that vehicle's command is
-    NaN (and stays so), ``diverged`` says which, and the other vehicle flies on."""
+    (the numpy engine's float path then raised "math domain error" on math.sin(inf)). That
+    vehicle's command is NaN (and stays so), ``diverged`` says which, the other flies on."""
     art = Artefact(mode="adj_fixed", vehicle=SIH_QUADX, dt=0.005, gains=torch.tensor(DEFAULT_GAINS))
     ctrl = OnlineController(art, batch, n_steps=10, engine=engine)
     r = torch.zeros(batch, L.R_RREF.stop, dtype=torch.float64)      # hover at the origin
