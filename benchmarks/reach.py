@@ -83,11 +83,11 @@ def main(argv=None):
              "| kind | speed m/s | nominal size m | thrust N | tilt deg | flown size m | thrust N | tilt deg "
              "| with reserve: thrust N | tilt deg |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    mark = lambda f, t: "" if limits.within(f, t, vehicle) else " (beyond)"  # noqa: E731
     D = limits.wind_force
     for kind, v, (s0, f0, t0), (s1, f1, t1), (f2, t2) in rows:
-        f0r, t0r = (float(x) for x in curve_reach(kind, v, s0, vehicle, wind_force=D))
-        lines.append(f"| {kind} | {v:g} | {s0:.3f} | {f0:.2f} | {t0:.1f}{mark(f0r, t0r)} | {s1:.3f} | {f1:.2f} | {t1:.1f} "
+        # make_tasks grows exactly the curves beyond the limits (wind reserve included) at their nominal size
+        mark = " (beyond)" if s1 != s0 else ""
+        lines.append(f"| {kind} | {v:g} | {s0:.3f} | {f0:.2f} | {t0:.1f}{mark} | {s1:.3f} | {f1:.2f} | {t1:.1f} "
                      f"| {f2:.2f} | {t2:.1f} |")
     log.info("\n".join(lines))
     grown = ",".join(f"{k}@{v:g}:{a[0]:.3f}" for k, v, b, a, _ in rows if a[0] != b[0]) or "none"

@@ -63,7 +63,7 @@ from torch.overrides import TorchFunctionMode
 
 from .closed_loop import ClosedLoop, closed_loop_step, closed_loop_step_vjp
 from .compiled_lanes import NotLanes, lanes
-from .kernel_cache import private_dir, unsafe_reason, user_cache_root
+from .kernel_cache import compiler, private_dir, unsafe_reason, user_cache_root
 from .sweep_kernel import _SweepKernel
 
 log = logging.getLogger(__name__)
@@ -155,7 +155,7 @@ def _check_available():
     if missing:
         raise RuntimeError(f"the compiled engine needs inductor options this torch {torch.__version__} lacks "
                            f"({', '.join(missing)}); use path='eager' instead")
-    cxx = os.environ.get("CXX") or cfg.cpp.cxx[-1] or "g++"
+    cxx = compiler()
     if shutil.which(cxx) is None:
         raise RuntimeError(f"the compiled engine needs a C++ compiler ({cxx!r} not found on PATH, "
                            "set CXX to choose one); use path='eager' instead")

@@ -67,6 +67,13 @@ def user_cache_root() -> str:
     return os.path.join(base, "metatune_torch")
 
 
+def compiler() -> str:
+    """The C++ compiler every kernel of this package is built with: ``$CXX``, else the one
+    inductor is configured with, else ``g++`` (whether it is on PATH is the caller's check)."""
+    import torch._inductor.config as inductor
+    return os.environ.get("CXX") or inductor.cpp.cxx[-1] or "g++"
+
+
 def _inductor_default() -> str:
     from torch._inductor.runtime.cache_dir_utils import default_cache_dir
     return default_cache_dir()

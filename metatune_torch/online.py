@@ -41,18 +41,11 @@ import torch
 from . import layout as L
 from .artefact import Artefact
 from .closed_loop import flight_modules
-from .controller import GeometricController
 from .gain_sources import PolicyGains, rate_limit_steps, schedule_index
-from .observer import ExtendedStateObserver
 from .reference import initial_estimate
-from .step_codegen import CONTROL, OBSERVE, FlownStep, compiler_available
+from .step_codegen import CONTROL, OBSERVE, FlownStep, builtin, compiler_available
 
 ENGINES = ("auto", "torch", "cpp")
-
-
-def _builtin(observer, controller) -> bool:
-    """Whether these are the package's own modules (what ``engine="auto"`` generates C++ for)."""
-    return type(observer) is ExtendedStateObserver and type(controller) is GeometricController
 
 
 class OnlineController:
@@ -70,7 +63,7 @@ class OnlineController:
         if engine == "cpp" and not cpp_ok:
             raise ValueError("engine='cpp' needs dtype float64 on the CPU")
         if engine == "auto":
-            engine = "cpp" if cpp_ok and _builtin(self.observer, self.controller) and compiler_available() else "torch"
+            engine = "cpp" if cpp_ok and builtin(self.observer, self.controller) and compiler_available() else "torch"
         self.engine = engine
         self.cpp = None
         if engine == "cpp":  # a module the generator cannot express raises here, never flies on torch silently

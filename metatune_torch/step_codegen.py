@@ -56,7 +56,7 @@ import torch
 
 from . import layout as L
 from .compiled_lanes import NotLanes
-from .kernel_cache import cache_dir, load_library, verified
+from .kernel_cache import cache_dir, compiler, load_library, verified
 from .sweep_kernel import _Emitter
 
 log = logging.getLogger(__name__)
@@ -415,11 +415,6 @@ def write_step_sources(folder, observer, controller, dtype=None) -> tuple:
 
 # ---- built, cached, called through ctypes ----------------------------------------------------
 
-def compiler() -> str:
-    """The C++ compiler the step is built with: ``$CXX`` or ``g++``."""
-    return os.environ.get("CXX") or "g++"
-
-
 def compiler_available() -> bool:
     return shutil.which(compiler()) is not None
 
@@ -452,14 +447,21 @@ def _package_digest() -> str:
     return h.hexdigest()
 
 
+def builtin(observer, controller) -> bool:
+    """Whether these are the package's own observer and controller types (not subclasses):
+    the modules whose configuration alone keys their step (:func:`_config_key`) and that
+    ``OnlineController(engine="auto")`` generates C++ for."""
+    from .controller import GeometricController
+    from .observer import ExtendedStateObserver
+
+    return type(observer) is ExtendedStateObserver and type(controller) is GeometricController
+
+
 def _config_key(observer, controller):
     """What the generated source of the package's own modules depends on, known without
     generating it (their public attributes, this package's code, torch), or None (other
     module types, or attributes that are not plain values): then the source itself is the key."""
-    from .controller import GeometricController
-    from .observer import ExtendedStateObserver
-
-    if type(observer) is not ExtendedStateObserver or type(controller) is not GeometricController:
+    if not builtin(observer, controller):
         return None
     try:
         cfg = [_plain(sorted((k, v) for k, v in vars(m).items() if not k.startswith("_")))

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from .compiled_lanes import NotLanes
-from .kernel_cache import load_library
+from .kernel_cache import compiler, load_library
 
 aten = torch.ops.aten
 
@@ -380,7 +380,7 @@ class _SweepKernel:
             if sym is None and uses[name]:
                 raise NotLanes(f"this torch exports no Sleef_{name}{tag}_u10")
             fns.append(ctypes.cast(sym, ctypes.c_void_p).value if sym is not None else None)
-        cxx = os.environ.get("CXX") or torch._inductor.config.cpp.cxx[-1] or "g++"
+        cxx = compiler()
         # -march=native: the CPU is part of the key, in case a cache dir is shared between machines
         digest = hashlib.sha256("\n".join((src, cxx, *self._CXXFLAGS, torch.__version__, _cpu_id())).encode())
         # a private per-user directory; the library is loaded only if it matches the digest

@@ -205,9 +205,9 @@ class PX4Backend:
         aux = artefact if (artefact.is_policy or artefact.gains.shape[0] == 1) else replace(artefact,
                                                                                             gains=artefact.gains[:1])
         # the flown step (OnlineController's generated C++, step_codegen) is generated and built
-        # here, once per process and loop configuration: it takes seconds, never mid-flight
+        # here, once per process and loop configuration (aux and artefact share it: they differ
+        # only in gains): it takes seconds, never mid-flight
         OnlineController(aux, 1)
-        OnlineController(artefact, 1, n_steps=tasks.n_steps)
         session = OffboardSession(link, cfg, airframe, params)
         recs = [None] * B
         self._done = [False] * B
