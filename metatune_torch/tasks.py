@@ -282,8 +282,16 @@ def _random_min_snap(speeds, n_steps, dt, gen, M, size, altitude) -> TrajectoryS
 class TaskDistribution:
     """p(T): kinds drawn uniformly, speed uniform in ``speed`` (m/s), wind with a constant
     force uniform in ``[0, force]`` N (random horizontal direction), constant body torque
-    uniform in ``[0, torque]`` N·m, and ``gusts`` 1−cos gusts of up to ``gust_force`` N /
-    ``gust_torque`` N·m. ``duration`` s of flight at control period ``dt`` s.
+    uniform in ``[0, torque]`` N·m, ``gusts`` 1−cos gusts of up to ``gust_force`` N /
+    ``gust_torque`` N·m, and low-pass turbulence of std ``noise_force`` N / ``noise_torque`` N·m
+    per axis (time constant 0.5 s, as the grid's). ``duration`` s of flight at control period
+    ``dt`` s.
+
+    ``coupled_wind`` (default False): one wind strength ``a`` uniform in [0, 1] per task scales
+    every magnitude above together (constant force and torque, gusts, turbulence), as the
+    evaluation grid's levels do (level 2 is level 1 doubled; ``a`` = 0, ½, 1 are levels 0, 1, 2
+    for the PX4 preset's ``conf/task/px4.yaml``). False: the constant force and torque are drawn
+    independently and the gusts and turbulence are the same for every task.
 
     ``flyable`` (a ``ReachLimits`` or its fields as a mapping; default None) grows each curve to
     what the nominal vehicle can fly, as the evaluation grid does; None keeps the nominal sizes:
@@ -298,6 +306,9 @@ class TaskDistribution:
     gusts: int = 1
     gust_force: float = 1.0
     gust_torque: float = 0.02
+    noise_force: float = 0.0
+    noise_torque: float = 0.0
+    coupled_wind: bool = False
     duration: float = 5.0
     dt: float = 0.005
     noise: SensorNoise = field(default_factory=SensorNoise)
@@ -317,10 +328,12 @@ class TaskDistribution:
         lo, hi = (float(v) for v in self.speed)
         if not (0 <= lo <= hi and math.isfinite(hi)):
             raise ValueError(f"task.speed must be [lo, hi] with 0 <= lo <= hi m/s, got {self.speed}")
-        for name in ("force", "torque", "gust_force", "gust_torque"):
+        for name in ("force", "torque", "gust_force", "gust_torque", "noise_force", "noise_torque"):
             v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"task.{name} must be finite and >= 0, got {v}")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"task.{name} must be a finite number >= 0, got {v!r}")
+        if not isinstance(self.coupled_wind, bool):
+            raise ValueError(f"task.coupled_wind must be true or false, got {self.coupled_wind!r}")
         if not (self.duration > 0 and self.dt > 0 and self.duration >= self.dt):
             raise ValueError(f"task.duration ({self.duration} s) and task.dt ({self.dt} s) must be > 0, duration >= dt")
         if isinstance(self.noise, dict):
@@ -337,6 +350,16 @@ class TaskDistribution:
     def n_steps(self) -> int:
         return int(round(self.duration / self.dt))
 
+    def wind(self, a: float, b: float) -> WindProfile:
+        """One task's wind from its two uniform draws ``a``, ``b`` in [0, 1] (class docstring)."""
+        if self.coupled_wind:
+            g = n = b = a
+        else:
+            g = n = 1.0
+        return WindProfile(force=float(self.force * a), torque=float(self.torque * b), gust_count=self.gusts,
+                           gust_force=float(self.gust_force * g), gust_torque=float(self.gust_torque * g),
+                           noise_force=float(self.noise_force * n), noise_torque=float(self.noise_torque * n))
+
     def sample(self, batch: int, seed: int, dtype=torch.float64, device=None,
                vehicle: VehicleParams = SIH_QUADX) -> TaskBatch:
         if batch < 1:
@@ -346,8 +369,7 @@ class TaskDistribution:
         lo, hi = self.speed
         speeds = lo + (hi - lo) * torch.rand(batch, generator=g, dtype=torch.float64)
         u = torch.rand(batch, 2, generator=g, dtype=torch.float64)
-        winds = [WindProfile(force=float(self.force * a), torque=float(self.torque * b), gust_count=self.gusts,
-                             gust_force=self.gust_force, gust_torque=self.gust_torque) for a, b in u.tolist()]
+        winds = [self.wind(a, b) for a, b in u.tolist()]
         return make_tasks(kinds, speeds, winds, self.n_steps, self.dt, self.noise, seed=seed * 7919 + 1,
                           dtype=dtype, device=device, vehicle=vehicle, randomise=self.randomise,
                           flyable=self.flyable, heading_deg=self.heading_deg)

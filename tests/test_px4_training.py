@@ -63,6 +63,8 @@ def train_py(*args):
     (["inner_loop=px4", "mode=dt_fixed"], "inner_loop=px4 works with the adjoint modes"),
     (["inner_loop=px4", "inner_loop.rate_hz=300"], "inner_loop.rate_hz"),
     (["inner_loop=px4", "inner_loop.latency_ms=[4,30]"], "inner_loop.latency_ms must lie within"),
+    (["experiment=px4_fixed", "task.noise_force=-1"], "task.noise_force must be a finite number >= 0"),
+    (["experiment=px4_fixed", "task.coupled_wind=maybe"], "task.coupled_wind must be true or false"),
 ])
 def test_bad_px4_settings_exit_2_naming_the_field(tmp_path, args, match):
     r = train_py(*args, f"hydra.run.dir={tmp_path / 'run'}")

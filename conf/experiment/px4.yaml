@@ -4,7 +4,7 @@
 # policy.init_from=<px4_fixed run>/artefact.pt. PX4 holds the rate gain set from the policy's
 # first k_Ω for the whole flight (the bridge streams no gains in rates mode), and so does the model.
 defaults:
-  - override /task: quick
+  - override /task: px4
   - override /inner_loop: px4
 mode: metatune
 gain_bounds: null
