@@ -7,6 +7,12 @@ torque: 0.05           # N m, constant body torque, uniform in [0, torque]
 gusts: 1               # 1-cos gusts per task
 gust_force: 1.0        # N, peak
 gust_torque: 0.02      # N m, peak
+noise_force: 0.0       # N, std per axis of low-pass turbulence (time constant 0.5 s)
+noise_torque: 0.0      # N m, the same for the body torque
+coupled_wind: false    # true: one strength a ~ U[0, 1] per task scales every wind magnitude above
+                       # together, as the evaluation grid's levels do (conf/task/px4.yaml)
+flyable: null          # trajectories.reach.ReachLimits fields: grow each curve to within the rotors'
+                       # reach as the grid does; null keeps the nominal sizes
 duration: 5.0          # s of flight per task
 heading_deg: 0.0       # deg: every path and its yaw turned about the vertical (north -> east)
 dt: ${dt}
