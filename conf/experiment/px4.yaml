@@ -9,12 +9,13 @@ defaults:
 mode: metatune
 gain_bounds: null
 trainer:
-  steps: 300
+  steps: 600           # 300 left the policy within 1-13 % of its task=px4 baseline on PX4 SITL (validation
+                       # 0.1125 -> 0.0892 m); 600 reach 0.0794 m, and the SITL margin grew with it
   batch: 32
   val_every: 50
   val_batch: 32
   checkpoint_every: 50
-  figures_every: 300
+  figures_every: 600
   path: compiled
 optimizer:
   lr: 1.0e-3
