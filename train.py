@@ -4,7 +4,9 @@
     python train.py mode=adj_fixed trainer.steps=100 task.speed=[3,4]
     python train.py trainer.resume=<run dir>            # continue it with the settings it was started with
 
-Ends with one line: ``final: mode=<mode> rmse_init=<m> rmse_val=<m> steps=<n> artefact=<path>``.
+Ends with one line: ``final: mode=<mode> rmse_init=<m> rmse_val=<m> steps=<n> artefact=<path>``
+(``rmse_val``: the validation RMSE of what was exported, the best validation's unless
+``trainer.export=last``; the log names its step).
 
 Before Hydra writes anything into the run dir (``training.run_dir.RunDirGuard``, a Hydra
 callback) the run dir is claimed: it must be writable, no other training may be running in

@@ -16,3 +16,4 @@ gauss_newton: false
 gn_rel_eps: 1.0e-3
 progress: true
 objective: rmse        # rmse: mean over tasks of sqrt(L_b) (per-task RMS, what evaluation reports) | mse: mean of L_b
+export: best           # best: artefact.pt holds the best validation's parameters (fewest crashed, then lowest RMSE) | last: the last step's

@@ -9,7 +9,8 @@ is replaced atomically (write to a temporary file, fsync, rename), so a run kill
 moment leaves the previous checkpoint intact; the temporary ``.tmp-*.pt`` a kill leaves
 behind is removed on the next start (:func:`clean_temp_files`). Task batches are drawn from
 ``seed + step``, so the state above is all a resumed run needs to continue exactly where it
-stopped.
+stopped. An optional ``best`` holds the best validation's step, RMSE, crash count and
+parameters (``trainer.export=best``).
 
 A run folder that already holds a run (``checkpoint.pt``, ``artefact.pt`` or TensorBoard
 events in ``tb/``) is refused unless ``trainer.resume`` continues it or
@@ -39,11 +40,11 @@ KEYS = ("format", "step", "tunable", "optimizer", "history", "config", "facts")
 RUN_MARKERS = ("checkpoint.pt", "artefact.pt", "tb")
 
 # config keys a resumed run may change: they do not change the trained parameters
-# (how long to train, when to stop/validate/checkpoint/plot, logging, threads, and the step
-# engine: eager and compiled give the same numbers, to 1e-14)
+# (how long to train, when to stop/validate/checkpoint/plot, which validation to export,
+# logging, threads, and the step engine: eager and compiled give the same numbers, to 1e-14)
 RESUME_MAY_CHANGE = ("trainer.steps", "trainer.stop_after", "trainer.resume", "trainer.overwrite",
-                     "trainer.progress", "trainer.val_every", "trainer.checkpoint_every", "trainer.figures_every",
-                     "trainer.path", "logger.*", "threads")
+                     "trainer.export", "trainer.progress", "trainer.val_every", "trainer.checkpoint_every",
+                     "trainer.figures_every", "trainer.path", "logger.*", "threads")
 
 
 class RunDirError(ValueError):
@@ -51,12 +52,17 @@ class RunDirError(ValueError):
     training, cannot be written): one line naming the folder and the setting that chose it."""
 
 
-def save_checkpoint(folder: str, step: int, tunable, optimizer, history: list, config: dict, facts: dict = None):
+def save_checkpoint(folder: str, step: int, tunable, optimizer, history: list, config: dict, facts: dict = None,
+                    best: dict = None):
     """Write ``folder/checkpoint.pt`` atomically (``artefact.atomic_save``: a write that fails,
-    disk full, is an ``OSError`` naming the file; the previous checkpoint is left as it was)."""
-    atomic_save({"format": FORMAT, "step": int(step), "tunable": tunable.state_dict(),
-                 "optimizer": optimizer.state_dict(), "history": history, "config": config or {},
-                 "facts": facts or {}}, os.path.join(folder, NAME))
+    disk full, is an ``OSError`` naming the file; the previous checkpoint is left as it was).
+    ``best`` (optional): the best validation so far, ``{"step", "rmse", "crashed", "tunable"}``,
+    so a resumed run exports what an uninterrupted one would."""
+    d = {"format": FORMAT, "step": int(step), "tunable": tunable.state_dict(), "optimizer": optimizer.state_dict(),
+         "history": history, "config": config or {}, "facts": facts or {}}
+    if best is not None:
+        d["best"] = best
+    atomic_save(d, os.path.join(folder, NAME))
 
 
 def load_checkpoint(folder: str, what: str = "trainer.resume") -> dict:
@@ -83,14 +89,10 @@ def _check(d):
     missing = [k for k in KEYS if k not in d]
     if missing:
         raise ValueError(f"missing field(s) {missing}")
-    if isinstance(d["step"], bool) or not isinstance(d["step"], int) or d["step"] < 0:
-        raise ValueError(f"step must be an integer >= 0, got {d['step']!r}")
-    t = d["tunable"]
-    if not isinstance(t, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in t.items()):
-        raise ValueError("tunable must map parameter names to tensors")
-    for k, v in t.items():
-        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
-            raise ValueError(f"tunable[{k!r}] holds non-finite values")
+    _check_count(d["step"], "step")
+    _check_state(d["tunable"], "tunable")
+    if d.get("best") is not None:
+        _check_best(d["best"], d["tunable"])
     o = d["optimizer"]
     if not isinstance(o, dict) or "state" not in o or "param_groups" not in o:
         raise ValueError("optimizer must be an optimizer state_dict (state, param_groups)")
@@ -101,6 +103,32 @@ def _check(d):
         if not isinstance(d[k], dict):
             raise ValueError(f"{k} must be a dict")
         check_plain(d[k], k, finite=False)
+
+
+def _check_count(v, what: str):
+    if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+        raise ValueError(f"{what} must be an integer >= 0, got {v!r}")
+
+
+def _check_state(t, what: str):
+    if not isinstance(t, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in t.items()):
+        raise ValueError(f"{what} must map parameter names to tensors")
+    for k, v in t.items():
+        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            raise ValueError(f"{what}[{k!r}] holds non-finite values")
+
+
+def _check_best(b, tunable: dict):
+    if not isinstance(b, dict) or set(b) != {"step", "rmse", "crashed", "tunable"}:
+        raise ValueError("best must be a dict of step, rmse, crashed, tunable")
+    for k in ("step", "crashed"):
+        _check_count(b[k], f"best.{k}")
+    if isinstance(b["rmse"], bool) or not isinstance(b["rmse"], float) or not (math.isfinite(b["rmse"])
+                                                                             and b["rmse"] >= 0):
+        raise ValueError(f"best.rmse must be a finite number >= 0 (m), got {b['rmse']!r}")
+    _check_state(b["tunable"], "best.tunable")
+    if {k: tuple(v.shape) for k, v in b["tunable"].items()} != {k: tuple(v.shape) for k, v in tunable.items()}:
+        raise ValueError("best.tunable must hold the same parameters, of the same shapes, as tunable")
 
 
 def clean_temp_files(folder: str) -> list:

@@ -76,7 +76,10 @@ class TrainerConfig:
     what a step minimises over its healthy tasks, ``rmse`` = mean of √L_b (each task's
     RMS error, what the evaluation reports; the default) or ``mse`` = mean of L_b (a task
     with metre-scale errors, e.g. a figure-8 past the rotors' limits, then outweighs a
-    hundred tasks flown to centimetres)."""
+    hundred tasks flown to centimetres); export: what ``artefact.pt`` holds at the end,
+    ``best`` = the parameters of the validation with the fewest crashed tasks and, among
+    those, the lowest RMSE (the default: a noisy last step does not decide what flies) or
+    ``last`` = those of the last step."""
 
     steps: int = 200
     batch: int = 16
@@ -94,6 +97,7 @@ class TrainerConfig:
     gn_rel_eps: float = 1e-3
     progress: bool = True
     objective: str = "rmse"
+    export: str = "best"
 
     def __post_init__(self):
         for name in ("steps", "batch", "val_every", "val_batch", "checkpoint_every", "figures_every"):
@@ -110,6 +114,8 @@ class TrainerConfig:
             raise ValueError(f"trainer.path must be one of {list(PATHS)}, got {self.path!r}")
         if self.objective not in OBJECTIVES:
             raise ValueError(f"trainer.objective must be one of {list(OBJECTIVES)}, got {self.objective!r}")
+        if self.export not in EXPORTS:
+            raise ValueError(f"trainer.export must be one of {list(EXPORTS)}, got {self.export!r}")
         for name in ("overwrite", "gauss_newton", "progress"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"trainer.{name} must be true or false, got {getattr(self, name)!r}")
@@ -120,6 +126,7 @@ class TrainerConfig:
 
 
 OBJECTIVES = ("rmse", "mse")
+EXPORTS = ("best", "last")
 # optimizer.lr's upper end: Adam moves each parameter by about lr a step, and a gain logit
 # moved by 10 has saturated its sigmoid (the gain sits on its bound)
 MAX_LR = 10.0
@@ -287,6 +294,8 @@ class Trainer:
         self.config = config or {}
         self.gradient_fn = gradient_fn
         self.history, self.step = [], 0
+        # the best validation so far: {"step", "rmse", "crashed", "tunable": state_dict copy}
+        self.best = None
         self.checkpoint_step = None  # the step of the checkpoint.pt in out_dir this run wrote or resumed
         if cfg.resume:  # checked before anything is written or sampled
             ck = load_checkpoint(cfg.resume)
@@ -311,6 +320,11 @@ class Trainer:
                 raise ValueError(f"trainer.resume: {cfg.resume}/checkpoint.pt does not fit this run: "
                                  f"{str(e).splitlines()[0]}") from None
             self.step, self.history = int(ck["step"]), list(ck["history"])
+            self.best = ck.get("best")
+            if self.best is None and self.history:
+                log.warning("trainer.resume: %s/checkpoint.pt holds no best validation (it predates best-validation "
+                            "tracking, or no validation so far was finite): the best is chosen among the "
+                            "validations from step %d on", cfg.resume, self.step)
             self.checkpoint_step = self.step
             log.info("resumed %s at step %d", cfg.resume, self.step)
 
@@ -416,6 +430,21 @@ class Trainer:
             ro, vt = v["rollout"], self.val_tasks
             period = getattr(self.tunable, "period_steps", max(1, vt.n_steps // ro.gains.shape[1]))
             self.tb.figures(step, vt.ref[0, :, :3].cpu(), ro.x[0, :-1, :3].cpu(), ro.gains[0].cpu(), vt.dt, period)
+        self._note_best(step, v)
+
+    def _note_best(self, step: int, v: dict):
+        """Keep a copy of the parameters if this validation beats the best so far: fewer crashed
+        tasks first (an RMSE over fewer tasks is not comparable), then a lower RMSE."""
+        if not math.isfinite(v["rmse"]) or v["crashed"] >= self.val_tasks.batch:
+            return
+        b = self.best
+        if b is not None and (v["crashed"], v["rmse"]) >= (b["crashed"], b["rmse"]):
+            return
+        self.best = {"step": int(step), "rmse": float(v["rmse"]), "crashed": int(v["crashed"]),
+                     "tunable": self._state_copy()}
+
+    def _state_copy(self) -> dict:
+        return {k: t.detach().clone() for k, t in self.tunable.state_dict().items()}
 
     # -- the run --------------------------------------------------------------------------
     def _take_over(self):
@@ -435,7 +464,7 @@ class Trainer:
 
     def _checkpoint(self):
         save_checkpoint(self.out_dir, self.step, self.tunable, self.optimizer, self.history, self.config,
-                        self.facts())
+                        self.facts(), best=self.best)
         self.checkpoint_step = self.step
 
     def fit(self) -> dict:
@@ -516,12 +545,29 @@ class Trainer:
         if run["failed"] is not None:
             result["refused"] = run["failed"]
         elif result["finished"] and self.rank == 0:
-            why = self.export_refusal(v)
-            if why:
-                result["refused"] = why
-                log.error("no artefact exported: %s", why)
-            else:
-                result["artefact"] = self.export()
+            b = self.best if self.cfg.export == "best" else None
+            last = None
+            if b is not None and b["step"] != self.step:
+                log.info("trainer.export=best: exporting step %d (validation RMSE %.4f m, %d crashed); the last "
+                         "step, %d, read %.4f m (%d crashed)", b["step"], b["rmse"], b["crashed"], self.step,
+                         v["rmse"], v["crashed"])
+                # exported from the best parameters; the trainer keeps the last step's (as the
+                # checkpoint and every other rank hold them)
+                last = self._state_copy()
+                self.tunable.load_state_dict(b["tunable"])
+                result.update(rmse_val=b["rmse"], rmse_val_last=v["rmse"])
+                v = {**v, "rmse": b["rmse"], "crashed": b["crashed"]}
+            result["export_step"] = b["step"] if b is not None else self.step
+            try:
+                why = self.export_refusal(v)
+                if why:
+                    result["refused"] = why
+                    log.error("no artefact exported: %s", why)
+                else:
+                    result["artefact"] = self.export()
+            finally:
+                if last is not None:
+                    self.tunable.load_state_dict(last)
         return result
 
     def export_refusal(self, v: dict) -> Optional[str]:
