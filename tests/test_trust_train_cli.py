@@ -403,3 +403,18 @@ def test_multirun_runs_every_job_and_reports_the_failed(tmp_path):
     jobs = json.load(open(sweep / "multirun_summary.json"))["jobs"]
     assert [j["exit"] for j in jobs] == [2, 0], jobs
     assert os.path.exists(os.path.join(jobs[1]["dir"], "artefact.pt"))
+
+
+def test_a_run_started_with_overwrite_resumes_with_the_readmes_command(tmp_path):
+    """``make train`` / ``make paper`` / ``make hil`` start their runs with trainer.overwrite=true;
+    ``python train.py trainer.resume=<run dir>`` used to take that setting from the checkpoint
+    and refuse itself ("trainer.overwrite=true and trainer.resume exclude each other")."""
+    run = tmp_path / "run"
+    r = train_py(*FAST, "logger=none", "trainer.steps=2", "trainer.overwrite=true", f"hydra.run.dir={run}")
+    assert r.returncode == 0, r.stderr[-3000:]
+    r = train_py(f"trainer.resume={run}", "trainer.steps=4")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert final_line(r).endswith(f"steps=4 artefact={run}/artefact.pt")
+    assert load_checkpoint(str(run))["step"] == 4
+    r = train_py(f"trainer.resume={run}", "trainer.overwrite=true")  # given on the resume itself: still refused
+    assert r.returncode == 2 and "exclude each other" in one_line(r), r.stderr[-3000:]

@@ -343,7 +343,8 @@ def _fill(d: dict, src: dict):
 def resume_config(saved: dict, new: dict, overrides, structure: dict, local_rank=None) -> dict:
     """The config a resume runs with: the checkpoint's (``saved``), with the settings given on
     the command line (``overrides``, their values taken from ``new``, the config they
-    composed); keys the checkpoint lacks (settings added since) come from ``new``. A saved
+    composed); keys the checkpoint lacks (settings added since) come from ``new``. The saved
+    ``trainer.overwrite`` is dropped (a resume replaces nothing; given with it, it is refused). A saved
     ``cuda:N`` becomes this process's ``cuda:local_rank`` under torchrun (the checkpoint
     holds rank 0's)."""
     paths = given_paths(overrides, structure)
@@ -354,6 +355,10 @@ def resume_config(saved: dict, new: dict, overrides, structure: dict, local_rank
         present, value = _get(new, path)
         _set(eff, path, value, present)
     _fill(eff, new)  # settings this checkpoint predates (config_diff lists them)
+    if "trainer.overwrite" not in paths and isinstance(eff.get("trainer"), dict):
+        # a run started with trainer.overwrite=true (as make train / paper / hil start theirs)
+        # replaced what was there then; its resume continues it and replaces nothing
+        eff["trainer"]["overwrite"] = False
     dev = eff.get("device")
     if "device" not in paths and local_rank is not None and isinstance(dev, str) and dev.startswith("cuda"):
         eff["device"] = f"cuda:{int(local_rank)}"
