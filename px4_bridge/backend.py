@@ -59,7 +59,7 @@ from metatune_torch.vehicles import get_vehicle
 from . import leadin
 from .clock import Clock
 from .convert import yaw_from_R
-from .link import DEFAULT_URL, LinkError, MavLink
+from .link import DEFAULT_URL, LinkError, MavLink, VehicleStuck
 from .offboard import (Interrupted, LeftOffboard, OffboardConfig, OffboardLoop, OffboardSession, ParamsRefused,
                        abort_for, flight_statuses, handover, make_abort, new_record)
 from . import environment
@@ -387,7 +387,7 @@ class PX4Backend:
             try:
                 link.wait_armed(False, self.cfg.land_timeout)
             except LinkError:
-                raise LinkError(f"vehicle still armed in {link.mode_name}: not starting a flight") from None
+                raise VehicleStuck(f"vehicle still armed in {link.mode_name}: not starting a flight") from None
 
     def _log(self, tasks, recs, truth: bool, info: dict, status: list, halt: Optional[str]) -> FlightLog:
         B, N = tasks.batch, tasks.n_steps

@@ -12,7 +12,9 @@
    the same wind (the tasks' own, streamed to the patched SIH: ``wind.py``) and on the same
    state source (``--state-source mocap``, the default: SIH's truth plus mocap-like noise fused
    by EKF2 instead of GPS, ``mocap.py``; ``gps``: PX4's own set-up);
-3. a SITL that stops answering is restarted (``--max-restarts``) and the chunk flown again;
+3. a SITL that stops answering, or whose vehicle is still armed when a take-off is due (an
+   AUTO.LAND that never disarmed, a failsafe), is restarted (``--max-restarts``) and the chunk
+   flown again;
    the cells a crash left unflown in its take-off fly in another one;
    every flight is appended to ``flights.csv`` as it lands, so nothing flown is lost;
 4. writes ``table2.md`` / ``table2.csv`` (per cell, mean ± std over the seeds' ok flights,
@@ -44,6 +46,8 @@ import time
 from typing import Dict, List, Optional
 
 import torch
+
+from .link import VehicleStuck
 
 log = logging.getLogger("px4_bridge.hil")
 
@@ -140,14 +144,20 @@ class Hil:
         """One take-off flying ``tasks``; a SITL that stops answering is restarted and the flight
         flown again (``--max-restarts``)."""
         for attempt in range(self.args.max_restarts + 1):
-            fl = self.stock.fly(tasks) if method == "stock" else self.be.fly(arts[method], tasks)
-            if not fl.halt:
+            try:
+                fl = self.stock.fly(tasks) if method == "stock" else self.be.fly(arts[method], tasks)
+                halt = fl.halt
+            except VehicleStuck as e:
+                # still armed from the last take-off (AUTO.LAND that never disarmed, a failsafe of a
+                # starved SITL): nothing was flown, and only a fresh SITL flies again
+                fl, halt = None, str(e)
+            if not halt:
                 return fl
             if attempt == self.args.max_restarts or self.sitl is None:
                 raise RuntimeError(f"hil: PX4 stopped answering ({attempt + 1} time(s); "
                                    f"{'no SITL of ours to restart' if self.sitl is None else 'restarts used up'}): "
-                                   f"{fl.halt}")
-            self._restart(fl.halt)
+                                   f"{halt}")
+            self._restart(halt)
 
     def _fly_chunk(self, method, arts, chunk, seed, tasks):
         """Fly ``chunk``'s cells in one take-off; the cells a crash or abort left unflown

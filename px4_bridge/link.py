@@ -105,6 +105,11 @@ class LinkTimeout(LinkError, TimeoutError):
     """A wait ran out of time."""
 
 
+class VehicleStuck(LinkError):
+    """The vehicle is still armed (landing, or failed safe) when a flight is to start and did not
+    disarm within its wait: a SITL in that state is restarted by ``px4_bridge.hil``."""
+
+
 class CommandFailed(LinkError):
     def __init__(self, command: int, result: Optional[int], what: str = ""):
         self.command, self.result = command, result

@@ -109,3 +109,51 @@ def test_report_rebuilds_the_table_from_runs_and_a_reflight(tmp_path):
     table = (tmp_path / "out" / "table2.md").read_text()
     assert "| figure8 | 4 m/s | 2 | 0.400 ± 0.000 | 0.300 ± 0.000 | 1.200 ± 0.000 |" in table, table
     assert "not ok" not in table
+
+
+class StuckOnce(FakeBackend):
+    """Still armed (``VehicleStuck``) at the first take-off it is asked for, then flies."""
+
+    def __init__(self):
+        super().__init__(crash=())
+        self.stuck = True
+
+    def fly(self, art, tasks):
+        if self.stuck:
+            self.stuck = False
+            from px4_bridge.link import VehicleStuck
+            raise VehicleStuck("vehicle still armed in AUTO.LAND: not starting a flight")
+        return super().fly(art, tasks)
+
+    def close(self):
+        pass
+
+
+class FakeSitl:
+    def __init__(self):
+        self.starts = self.stops = 0
+        self.running = True
+
+    def stop(self):
+        self.stops += 1
+
+    def start(self, timeout):
+        self.starts += 1
+
+
+def test_a_vehicle_stuck_armed_restarts_the_sitl_and_the_grid_goes_on(tmp_path):
+    """The 1x grid stopped after its first take-off: PX4, starved by the load, failed safe and
+    stayed armed in AUTO.LAND, and the next take-off's refusal ended the run."""
+    chunk = [(2.0, 0, "circle_2d"), (2.0, 0, "figure8")]
+    be = StuckOnce()
+    h = _hil(tmp_path, be)
+    h.args.max_restarts, h.args.start_timeout, h.sitl = 1, 1.0, FakeSitl()
+    h._backends = lambda: (be, be)  # the restarted SITL's backends: the same fake
+    h._fly_chunk("policy", {"policy": None}, chunk, 0, cell_tasks(chunk, [0], 20, 0.005))
+    assert (h.sitl.stops, h.sitl.starts, h.restarts) == (1, 1, 1)
+    assert [r["status"] for r in h.rows] == ["ok", "ok"] and {r["sitl_restarts"] for r in h.rows} == {1}
+    h2 = _hil(tmp_path, StuckOnce())  # no restarts left: one line, the flights flown kept
+    h2.sitl = FakeSitl()
+    import pytest
+    with pytest.raises(RuntimeError, match="restarts used up.*still armed in AUTO.LAND"):
+        h2._fly_chunk("policy", {"policy": None}, chunk, 0, cell_tasks(chunk, [0], 20, 0.005))
