@@ -6,7 +6,8 @@ defaults:
   - override /task: paper
 mode: metatune
 trainer:
-  steps: 1200
+  steps: 3600          # with trainer.export=best; 1200 / 2400 / 3600 gave -48.3/-52.4/-49.0, -50.3/-55.3/-52.3,
+                       # -50.5/-56.0/-53.3 % at 2/3/4 m/s on the evaluation grid (2026-12-25), still improving
   batch: 64
   val_every: 100
   val_batch: 64

@@ -10,7 +10,9 @@ mode: metatune
 gain_bounds: null
 trainer:
   steps: 600           # 300 left the policy within 1-13 % of its task=px4 baseline on PX4 SITL (validation
-                       # 0.1125 -> 0.0892 m); 600 reach 0.0794 m, and the SITL margin grew with it
+                       # 0.1125 -> 0.0892 m); 600 reach 0.0794 m, and the SITL margin grew with it. On an
+                       # AVX-512 machine (another rounding, another run) the best of the 600, exported by
+                       # trainer.export=best, is step 500: 0.0772 m (step 600: 0.0896 m)
   batch: 32
   val_every: 50
   val_batch: 32
