@@ -399,7 +399,11 @@ class PX4Backend:
         trace = {"u": np.full((B, N, 4), np.nan), "xh": np.full((B, N, L.XH_DIM), np.nan),
                  "att_est": np.full((B, N, 9), np.nan),
                  # the estimate's vehicle time, its arrival and the tick's start, bridge clock (s)
-                 "t_sample": np.full((B, N, 3), np.nan)}
+                 "t_sample": np.full((B, N, 3), np.nan),
+                 # the rate setpoint sent that tick (rates mode; NaN on ticks that sent none): Ω_sp rad/s
+                 # body FRD, thrust 0..1, to match against PX4's vehicle_rates_setpoint in its ulog
+                 "sp": np.full((B, N, 4), np.nan),
+                 "t_tick": np.full((B, N), np.nan)}   # the tick's instant, vehicle clock (s)
         flown = np.zeros(B, dtype=int)
         for i, r in enumerate(recs):
             if r is None or not r["pos_est"]:

@@ -5,7 +5,10 @@ the training model's replay (``metatune_torch.evaluation.replay``) and by anyone
 flight. Arrays: ``t`` (N,) s; ``pos``, ``pos_est``, ``pos_ref`` (B, N, 3) m world NED (``pos``
 the truth where the vehicle sends it); ``gains`` (B, N, 18) where the loop records them; the
 companion's ``u`` (B, N, 4) N, N·m, ESO state ``xh`` (B, N, 28), ``att_est`` (B, N, 9) and
-``t_sample`` (B, N, 3): the estimate's vehicle time, its arrival and the tick's start, s; ``dist``
+``t_sample`` (B, N, 3): the estimate's vehicle time, its arrival and the tick's start, s; ``sp``
+(B, N, 4) the rate setpoint sent (rates mode: Ω_sp rad/s body FRD, thrust 0..1; NaN on ticks that
+sent none), to match against PX4's own ``vehicle_rates_setpoint``, and ``t_tick`` (B, N) the tick's
+instant on the vehicle's clock, s (what the estimate is extrapolated to); ``dist``
 (B, N, 6) the task's wind wrench (d_f N world NED, d_τ N·m body FRD) where given; ``cells``
 one label per task, plus whatever scalars the caller adds (``meta``).
 """

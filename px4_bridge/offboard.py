@@ -444,6 +444,7 @@ class OffboardLoop:
             raise make_abort(Diverged, f"position error {err:.2f} m > {cfg.max_pos_error} m", cfg.on_divergence)
         if s.R[2, 2] < self.cos_tilt:
             raise make_abort(Diverged, f"tilt beyond {cfg.max_tilt_deg} deg", cfg.on_divergence)
+        sent = np.full(4, np.nan)  # what went to PX4 this tick (rates mode): Ω_sp rad/s FRD, thrust 0..1
         if k % self.send_every == 0:
             if cfg.mode == "attitude":
                 q, thr = setpoints.attitude_setpoint(ctl.controller, ctl.xh, r, gains[:, L.G_THETA], u, self.vehicle,
@@ -453,6 +454,7 @@ class OffboardLoop:
                 rates, thr = setpoints.rates_setpoint(u, ctl.xh[0, L.XH_W].numpy(), self.rate_gain, self.vehicle,
                                                       cfg.max_rate_sp)
                 link.send_attitude_target(self.type_mask, rates=rates, thrust=thr)
+                sent = np.append(rates, thr)
         if self.streamer is not None and k % self.art.period_steps == 0:
             g = gains[0].numpy()
             self.streamer.update(g[L.G_KR], g[L.G_KW])
@@ -467,6 +469,8 @@ class OffboardLoop:
             record["u"].append(u[0].numpy().copy())
             record["xh"].append(ctl.xh[0].numpy().copy())
             record["t_sample"].append(np.array([est.t_vehicle, est.t_rx, now]))
+            record["sp"].append(sent)
+            record["t_tick"].append(t_tick)
 
 
 def parse_setting(text: str) -> tuple:
@@ -566,7 +570,8 @@ def flight_statuses(done, aborted: Optional[Aborted]) -> list:
 
 
 def new_record() -> dict:
-    return {k: [] for k in ("pos_est", "pos_true", "att_true", "att_est", "gains", "u", "xh", "t_sample")}
+    return {k: [] for k in ("pos_est", "pos_true", "att_true", "att_est", "gains", "u", "xh", "t_sample", "sp",
+                            "t_tick")}
 
 
 def handover(new: OnlineController, old: Optional[OnlineController]) -> OnlineController:

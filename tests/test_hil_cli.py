@@ -4,13 +4,16 @@ line, parameters back) against the in-repo PX4 peer in its own process (``--url`
 from __future__ import annotations
 
 import csv
+import glob
 import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
+from metatune_torch import layout as L
 from metatune_torch.artefact import Artefact
 from metatune_torch.gains import DEFAULT_GAINS
 from metatune_torch.vehicles import SIH_QUADX
@@ -65,7 +68,8 @@ def test_hil_flies_baseline_policy_and_stock_on_the_peer_and_writes_table2(tmp_p
             r = _hil("--url", f"udpin:127.0.0.1:{port}", "--baseline", artefacts[0], "--policy", artefacts[1],
                      "--kinds", "circle_2d", "--speeds", "2", "--wind-levels", "1", "--seeds", "0", "--duration", "2",
                      "--cells-per-flight", "1", "--state-source", "gps", "--speed-factor", f"{scale:.4f}",
-                     "--offboard", "settle_s=0.2", "--offboard", "prestream_s=0.2", "--out", str(out))
+                     "--offboard", "settle_s=0.2", "--offboard", "prestream_s=0.2", "--out", str(out),
+                     "--logs", str(out / "logs"))
         finally:
             stop_process(proc)
         with open(out / "flights.csv") as f:
@@ -91,3 +95,15 @@ def test_hil_flies_baseline_policy_and_stock_on_the_peer_and_writes_table2(tmp_p
     for name in ("table2.csv", "summary.json"):
         assert os.path.getsize(out / name) > 0
     assert not (out / "px4_params_original.json").exists()   # every parameter given back
+    # each companion flight's log holds the rate setpoint it sent: Ω̂ + τ/(S∘P_rate), thrust 0..1
+    for method in ("baseline", "policy"):
+        (path,) = glob.glob(str(out / "logs" / f"flight*_{method}.npz"))
+        with np.load(path, allow_pickle=False) as z:
+            sp, u, W, t_tick = z["sp"][0], z["u"][0], z["xh"][0][:, L.XH_W], z["t_tick"][0]
+        sent = np.isfinite(sp).all(-1)
+        assert sent.sum() > 0.9 * np.isfinite(u).all(-1).sum()
+        assert (np.diff(t_tick[sent]) > 0).all()   # the ticks' instants, on the vehicle's clock
+        assert ((sp[sent, 3] > 0) & (sp[sent, 3] < 1)).all()
+        dw, tau = sp[sent, :3] - W[sent], u[sent, 1:4]
+        big = np.abs(tau) > 1e-3   # the rate gain is positive: the offset points as the torque does
+        assert big.any() and (np.sign(dw[big]) == np.sign(tau[big])).all()
