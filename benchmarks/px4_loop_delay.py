@@ -16,7 +16,7 @@ which the training model holds as it does (``px4_rate_loop``); that part is not 
     python benchmarks/px4_loop_delay.py --logs <hil --logs dir> --ulogs <PX4>/build/px4_sitl_sih/rootfs/log
 
 prints per log file and over all: ``loop_delay: files=<n> matched=<frac> up_ms=p5/p50/p95
-down_ms=... total_ms=...``. Needs ``pyulog`` (``pip install pyulog``).
+down_ms=... total_ms=...``. Needs ``pyulog`` (``pip install -e ".[ulog]"``).
 """
 from __future__ import annotations
 
@@ -91,7 +91,7 @@ def main(argv=None) -> int:
     try:
         table = ulog_setpoints(ulogs)
     except ImportError:
-        print("px4_loop_delay: needs pyulog (pip install pyulog)", file=sys.stderr)
+        print('px4_loop_delay: needs pyulog (pip install -e ".[ulog]")', file=sys.stderr)
         return 2
     allv = [[], [], []]
     sent = matched = 0
