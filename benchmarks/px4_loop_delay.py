@@ -24,6 +24,7 @@ import argparse
 import glob
 import logging
 import os
+import re
 import sys
 
 import numpy as np
@@ -82,8 +83,11 @@ def main(argv=None) -> int:
     ap.add_argument("--ulogs", required=True, nargs="+", help="PX4's ulogs (folders searched recursively, or files)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    expand = lambda xs, ext: sorted(p for x in xs for p in (glob.glob(os.path.join(x, "**", "*" + ext),  # noqa: E731
-                                                                      recursive=True) if os.path.isdir(x) else [x]))
+    # flight2 before flight10: the per-flight lines read in the order the grid flew them
+    natural = lambda p: [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p)]  # noqa: E731
+    expand = lambda xs, ext: sorted((p for x in xs for p in (glob.glob(os.path.join(x, "**", "*" + ext),  # noqa: E731
+                                                                       recursive=True) if os.path.isdir(x) else [x])),
+                                    key=natural)
     npzs, ulogs = expand(args.logs, ".npz"), expand(args.ulogs, ".ulg")
     if not npzs or not ulogs:
         print(f"px4_loop_delay: no {'bridge log (.npz)' if not npzs else 'ulog (.ulg)'} found", file=sys.stderr)

@@ -55,7 +55,7 @@ METHODS = ("baseline", "policy", "stock")
 KINDS = ("circle_2d", "circle_3d", "figure8")
 NOT_FLOWN = "aborted:not_flown"   # a cell an earlier crash or abort of its take-off left unflown
 FIELDS = ("method", "kind", "speed", "wind", "seed", "status", "rmse_truth", "rmse_est", "wind_applied",
-          "state_source", "est_truth_gap", "late_frac", "flight", "sitl_restarts")
+          "state_source", "est_truth_gap", "late_frac", "flight", "sitl_restarts", "host_load")
 
 
 def _mean_std(xs):
@@ -184,7 +184,7 @@ class Hil:
                              "wind_applied": bool(info.get("wind_applied")) if w > 0 else "",
                              "state_source": info.get("state_source"), "est_truth_gap": info["est_truth_gap_rmse"][i],
                              "late_frac": int(info.get("overruns", 0)) / ticks, "flight": self.flight_no,
-                             "sitl_restarts": self.restarts})
+                             "sitl_restarts": self.restarts, "host_load": host_load()})
             self.rows += rows
             with open(self.csv_path, "a", newline="") as f:
                 csv.DictWriter(f, FIELDS).writerows(rows)
@@ -274,6 +274,7 @@ class Hil:
         aborts = sum(1 for r in self.rows if r["status"].startswith("aborted"))
         lines += ["", f"Flights per method and status: {json.dumps(status)}; SITL restarts: {self.restarts}; "
                       f"wall {wall / 60:.1f} min; parameters left changed: {left or 'none'}.", "",
+                  load_line(self.rows), "",
                   "Headline (mean over the cells of a speed of the per-cell policy/baseline ratio of mean RMSE):",
                   "", *(f"- {k}: {_fmtx(v)}" for k, v in head.items())]
         with open(os.path.join(a.out, "table2.md"), "w") as f:
@@ -299,6 +300,26 @@ class Hil:
                 if r is not None:
                     rs.append(r)
         return statistics.fmean(rs) if rs else None
+
+
+def host_load() -> float:
+    """The host's 1-minute load average at the end of a take-off (NaN where the OS has none).
+    A lockstep SITL flies a different loop on a busy host: in one 0.5x grid the take-offs flown
+    beside a training took PX4's setpoints up one SIH step (4 ms) later than the rest, and the
+    policy's margin over the baseline in wind shrank; the column makes such a grid visible."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except (AttributeError, OSError):
+        return float("nan")
+
+
+def load_line(rows) -> str:
+    """One line on the host's load over the rows' take-offs (rows of older files have none)."""
+    xs = [float(r["host_load"]) for r in rows if str(r.get("host_load", "")).strip() not in ("", "nan")]
+    if not xs:
+        return "Host load: not recorded."
+    return (f"Host load (1-min average at each take-off's end): min {min(xs):.2f}, "
+            f"median {statistics.median(xs):.2f}, max {max(xs):.2f}.")
 
 
 def _ratio(num, den) -> Optional[float]:

@@ -47,6 +47,10 @@ from .pacing import PACES, TickPacer
 
 log = logging.getLogger(__name__)
 
+# a tick that sent no setpoint logs this (shared and read-only: no allocation per tick)
+_NO_SETPOINT = np.full(4, np.nan)
+_NO_SETPOINT.flags.writeable = False
+
 _WHY = {"MC_YAW_TQ_CUTOFF": "PX4's 2 Hz low-pass of the yaw torque would lag the companion's yaw loop by 80 ms: "
                             "on PX4 SITL it made the yaw rate oscillate at 1.25 Hz with the motors saturated",
         "MC_BAT_SCALE_EN": "battery scaling would rescale the torque and thrust the setpoint was computed for"}
@@ -444,7 +448,7 @@ class OffboardLoop:
             raise make_abort(Diverged, f"position error {err:.2f} m > {cfg.max_pos_error} m", cfg.on_divergence)
         if s.R[2, 2] < self.cos_tilt:
             raise make_abort(Diverged, f"tilt beyond {cfg.max_tilt_deg} deg", cfg.on_divergence)
-        sent = np.full(4, np.nan)  # what went to PX4 this tick (rates mode): Ω_sp rad/s FRD, thrust 0..1
+        sent = _NO_SETPOINT  # what went to PX4 this tick (rates mode): Ω_sp rad/s FRD, thrust 0..1
         if k % self.send_every == 0:
             if cfg.mode == "attitude":
                 q, thr = setpoints.attitude_setpoint(ctl.controller, ctl.xh, r, gains[:, L.G_THETA], u, self.vehicle,

@@ -88,10 +88,12 @@ def test_hil_flies_baseline_policy_and_stock_on_the_peer_and_writes_table2(tmp_p
         assert float(row["rmse_truth"]) < 1.0 and float(row["rmse_est"]) < 1.0
         # the peer is not the package's patched SIH: the wind is said not to be applied
         assert row["wind_applied"] == "False" and row["state_source"] == "gps"
+        assert float(row["host_load"]) >= 0   # the load each take-off flew under, to tell a busy grid
     line = r.stdout.strip().splitlines()[-1]
     assert line.startswith("hil: policy_over_baseline_2ms=") and "crashes=0 aborts=0" in line
     table = (out / "table2.md").read_text()
     assert "| circle_2d | 2 m/s | 1 |" in table and "policy/baseline" in table and "stock/policy" in table
+    assert "Host load (1-min average at each take-off's end): min " in table
     for name in ("table2.csv", "summary.json"):
         assert os.path.getsize(out / name) > 0
     assert not (out / "px4_params_original.json").exists()   # every parameter given back

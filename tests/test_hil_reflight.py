@@ -109,6 +109,7 @@ def test_report_rebuilds_the_table_from_runs_and_a_reflight(tmp_path):
     table = (tmp_path / "out" / "table2.md").read_text()
     assert "| figure8 | 4 m/s | 2 | 0.400 ± 0.000 | 0.300 ± 0.000 | 1.200 ± 0.000 |" in table, table
     assert "not ok" not in table
+    assert "Host load: not recorded." in table   # files written before the host_load column still report
 
 
 class StuckOnce(FakeBackend):
