@@ -304,9 +304,9 @@ class Hil:
 
 def host_load() -> float:
     """The host's 1-minute load average at the end of a take-off (NaN where the OS has none).
-    A lockstep SITL flies a different loop on a busy host: in one 0.5x grid the take-offs flown
-    beside a training took PX4's setpoints up one SIH step (4 ms) later than the rest, and the
-    policy's margin over the baseline in wind shrank; the column makes such a grid visible."""
+    A grid flown beside other work is not the quiet grid its table may be taken for: one 0.5x grid
+    flown beside a CI suite and a training lost most of the policy's margin in wind 2 x 4 m/s
+    (0.84 against 0.67 flown again quietly); the column makes such a grid visible."""
     try:
         return round(os.getloadavg()[0], 2)
     except (AttributeError, OSError):
