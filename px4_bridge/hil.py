@@ -175,6 +175,7 @@ class Hil:
                 rest = []
             self.flight_no += 1
             ticks = max(int(info.get("ticks", 0)), 1)
+            load = host_load()   # one reading per take-off, shared by its cells
             rows = []
             for i, (v, w, kind) in enumerate(sub):
                 if i in rest:
@@ -184,7 +185,7 @@ class Hil:
                              "wind_applied": bool(info.get("wind_applied")) if w > 0 else "",
                              "state_source": info.get("state_source"), "est_truth_gap": info["est_truth_gap_rmse"][i],
                              "late_frac": int(info.get("overruns", 0)) / ticks, "flight": self.flight_no,
-                             "sitl_restarts": self.restarts, "host_load": host_load()})
+                             "sitl_restarts": self.restarts, "host_load": load})
             self.rows += rows
             with open(self.csv_path, "a", newline="") as f:
                 csv.DictWriter(f, FIELDS).writerows(rows)
@@ -315,7 +316,7 @@ def host_load() -> float:
 
 def load_line(rows) -> str:
     """One line on the host's load over the rows' take-offs (rows of older files have none)."""
-    xs = [float(r["host_load"]) for r in rows if str(r.get("host_load", "")).strip() not in ("", "nan")]
+    xs = [x for x in (float(r.get("host_load") or "nan") for r in rows) if math.isfinite(x)]
     if not xs:
         return "Host load: not recorded."
     return (f"Host load (1-min average at each take-off's end): min {min(xs):.2f}, "
