@@ -14,6 +14,9 @@ setup(
     version="0.1.0",
     description="Adjoint-based meta-tuning of SE(3) controller and ESO gains for quadrotors",
     packages=find_packages(include=["metatune_torch", "metatune_torch.*", "px4_bridge", "px4_bridge.*"]),
+    # not Python, read from beside the package: PX4's SITL patches and the onboard module's sources
+    package_data={"px4_bridge": ["sitl_patches/*.patch", "onboard_px4/src/CMakeLists.txt",
+                                 "onboard_px4/src/metatune_onboard/*"]},
     python_requires=">=3.10",
     install_requires=[
         "numpy>=1.24",

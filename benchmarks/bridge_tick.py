@@ -10,7 +10,9 @@ Prints median / p90 / p99 milliseconds per tick of
 
 each with the torch modules (``engine=torch``) and the C++ step generated from them
 (``engine=cpp``, ``metatune_torch.step_codegen``, float64, called through ctypes), on a 4 m/s
-circle flown on the evaluation plant (the plant's step is not timed). Then the cost of
+circle flown on the evaluation plant (the plant's step is not timed); and the companion's tick
+in onboard mode (``OnboardLoop._tick``: the loop itself runs in PX4's module, the companion
+streams the reference and the gains and runs a policy's MLP at its 20 Hz). Then the cost of
 decoding one second of PX4 v1.16's offboard-link telemetry
 (``px4_bridge.peer.telemetry.PX4_STREAMS``: ~29 types, ~520 messages/s) in pymavlink,
 everything vs only what the bridge uses (``link.WANTED``, the link's pre-parse filter). The
@@ -64,6 +66,18 @@ class _Link:
     def heartbeat_age(self):
         return 0.0
 
+    clock = None
+
+    def add_listener(self, fn):
+        pass
+
+    def remove_listener(self, fn):
+        pass
+
+    def send_message(self, msg):
+        msg.pack(self.mav)
+        self.sent += 1
+
     def send_attitude_target(self, type_mask, q=(1.0, 0.0, 0.0, 0.0), rates=(0.0, 0.0, 0.0), thrust=0.0):
         self.mav.set_attitude_target_encode(0, 1, 1, int(type_mask), [float(c) for c in q], float(rates[0]),
                                             float(rates[1]), float(rates[2]), float(thrust)).pack(self.mav)
@@ -79,23 +93,32 @@ def artefacts():
     return {"fixed": fixed, "policy": policy}
 
 
-def fly(art, engine: str, n: int, whole_tick: bool):
-    """Per-tick seconds of ``ctl.step`` (or of ``loop._tick``) over an ``n``-tick circle."""
+def _circle(n: int):
+    """``(plant, link, chunk)``: an ``n``-tick 4 m/s circle on the evaluation plant."""
     tasks = make_tasks(["circle_2d"], [4.0], [WindProfile()], n, dt=DT)
     plant = EvalPlant(SIH_QUADX, PlantParams(physics_dt=DT, latency=0.0), 1)
     plant.reset(tasks.x0[:, :L.X_BODY_DIM])
-    link = _Link()
+    return plant, _Link(), leadin.Chunk(tasks.ref[0], tasks.task_features[0], None, "circle")
+
+
+def _measure(plant, link, t):
+    """The plant's state at ``t`` as the link's estimate."""
+    x = plant.state[0].numpy()
+    link.estimate = StateSample(t, t, x[0:3].copy(), x[3:6].copy(), x[6:15].reshape(3, 3).copy(), x[15:18].copy(),
+                                "bench")
+
+
+def fly(art, engine: str, n: int, whole_tick: bool):
+    """Per-tick seconds of ``ctl.step`` (or of ``loop._tick``) over an ``n``-tick circle."""
+    plant, link, chunk = _circle(n)
     loop = OffboardLoop(link, art, OffboardConfig(), params=None)
     loop.rate_gain = np.full(3, 0.4)
-    chunk = leadin.Chunk(tasks.ref[0], tasks.task_features[0], None, "circle")
     ctl = OnlineController(art, 1, engine=engine)
     zero = torch.zeros(1, 6, dtype=torch.float64)
     out = np.empty(n)
     for k in range(n):
         t = k * DT
-        x = plant.state[0].numpy()
-        link.estimate = StateSample(t, t, x[0:3].copy(), x[3:6].copy(), x[6:15].reshape(3, 3).copy(),
-                                    x[15:18].copy(), "bench")
+        _measure(plant, link, t)
         if whole_tick:
             t0 = time.perf_counter()
             loop._tick(ctl, chunk, k, t, t, None)
@@ -108,6 +131,35 @@ def fly(art, engine: str, n: int, whole_tick: bool):
             out[k] = time.perf_counter() - t0
         plant.step(ctl.u, zero, DT)
     return out[n // 10:]  # without the warm-up
+
+
+def fly_onboard(art, n: int):
+    """Per-tick seconds of ``OnboardLoop._tick`` (backend.mode=onboard: the loop runs in PX4; the
+    companion streams the reference pair and the gains, and a policy's MLP runs every
+    ``period_steps`` ticks on the module's reported estimate) on the same circle, flown here by
+    the torch modules standing in for the module (their cost is not timed)."""
+    from px4_bridge import onboard_protocol as proto
+    from px4_bridge.onboard_loop import OnboardLoop
+
+    plant, link, chunk = _circle(n)
+    loop = OnboardLoop(link, art, OffboardConfig(mode="onboard"), params=None)
+    loop.set_plan([(chunk, 0)], art, art, n)
+    module = OnlineController(art, 1, engine="cpp")   # what the module computes, untimed
+    ctl = OnlineController(art, 1, n_steps=n)         # the companion's gain source
+    zero = torch.zeros(1, 6, dtype=torch.float64)
+    out = np.empty(n)
+    for k in range(n):
+        t = k * DT
+        _measure(plant, link, t)
+        y = torch.as_tensor(link.estimate.y())[None]
+        u = module.step(y, chunk.ref[k:k + 1], chunk.task_k[k:k + 1])
+        loop.watch.state = proto.ModuleState(int(t * 1e6), "ENGAGED", module.xh[0].numpy(), u[0].numpy(), k, 100.0,
+                                             1.0, loop.digest, 0, y[0].numpy(), 2.0, k)
+        t0 = time.perf_counter()
+        loop._tick(ctl, chunk, k, t, t, None)
+        out[k] = time.perf_counter() - t0
+        plant.step(u, zero, DT)
+    return out[n // 10:]
 
 
 def telemetry_decode(seconds: float = 2.0):
@@ -153,6 +205,10 @@ def main(argv=None):
                 medians[engine, name, what] = float(np.median(t)) * 1e6
                 label = "OffboardLoop._tick   " if whole else "OnlineController.step"
                 print(f"{engine:5s} {name:6s} {label}  {fmt(t)}")
+    for name, art in arts.items():
+        t = fly_onboard(art, a.ticks)
+        medians["onboard", name, "tick"] = float(np.median(t)) * 1e6
+        print(f"onbrd {name:6s} OnboardLoop._tick    {fmt(t)}")
     try:
         rate, res = telemetry_decode()
     except ImportError as e:  # before the link's filter existed
@@ -166,6 +222,8 @@ def main(argv=None):
             cells = " / ".join(f"{e} {medians[e, name, what]:.0f}" for e in a.engines.split(","))
             parts.append(f"{name} {what} {cells}")
     print("median µs (" + " vs ".join(a.engines.split(",")) + "): " + "; ".join(parts))
+    print("onboard mode, the companion's tick (the loop runs in PX4), median µs: " +
+          "; ".join(f"{name} {medians['onboard', name, 'tick']:.0f}" for name in arts))
 
 
 if __name__ == "__main__":

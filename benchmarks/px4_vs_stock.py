@@ -83,6 +83,8 @@ def _fmt(xs) -> str:
 def run(args) -> int:
     try:
         overrides = dict(parse_setting(x) for x in args.offboard)
+        if args.mode is not None:
+            overrides["mode"] = args.mode
     except ValueError as e:
         raise SystemExit(f"--offboard: {e}") from None
     sitl = None
@@ -283,6 +285,9 @@ def main(argv=None) -> int:
     ap.add_argument("--connect-timeout", type=float, default=15.0)
     ap.add_argument("--start-timeout", type=float, default=90.0, help="s for the SITL to be ready (with --px4)")
     ap.add_argument("--originals-file", default=None, help="where the MC_* originals are kept during our flights")
+    ap.add_argument("--mode", default=None, choices=("rates", "attitude", "onboard"),
+                    help="the tuned loop: the companion's setpoints (rates: default, attitude) or inside PX4 (onboard: "
+                         "the metatune_onboard module of a 'sitl build --onboard' build)")
     ap.add_argument("--offboard", action="append", default=[], metavar="KEY=VALUE",
                     help="an OffboardConfig setting for the companion loop (repeatable), e.g. coast_after=1.0")
     ap.add_argument("--max-restarts", type=int, default=3,

@@ -184,6 +184,19 @@ class OnlineController:
         self.k += 1
         return self.u
 
+    @torch.no_grad()
+    def gains_only(self, y: torch.Tensor, xh: torch.Tensor, r: torch.Tensor,
+                   task_k: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """The gains of this tick (B,18) for an estimate ``xh`` (B,28) and measurement ``y``
+        (B,15) that a loop elsewhere computed (the PX4 module of onboard mode): a schedule's
+        entry, or the policy re-evaluated every ``period_steps`` ticks on these features and
+        rate-limited from the last gains, exactly as :meth:`step` chooses them; then the
+        next tick. Nothing of the observer or controller runs here."""
+        self.xh = xh
+        self.gains = self._gains(y, r, task_k)
+        self.k += 1
+        return self.gains
+
     def _gains(self, y, r, task_k):
         k = self.k
         if self.policy is not None:

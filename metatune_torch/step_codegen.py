@@ -21,6 +21,8 @@ comment names them); the gains, the estimate and the reference are arguments.
 
 Entry points (``T`` = double / float; arrays in the layouts of ``layout.py``):
 
+* ``mt_initial(y[15], r[25], xh[28])``: the estimate a flight starts from
+  (``OnlineController.initial_estimate`` at the reference sample's velocity and acceleration);
 * ``mt_predict(xh[28], y[15])``: the measurement the ESO predicts for its next step;
 * ``mt_observe(xh[28], u[4], y[15], psi[6], xh_out[28])``: the ESO update;
 * ``mt_control(xh[28], r[25], theta[12], u[4], Rd[9])``: command and desired attitude;
@@ -57,6 +59,7 @@ import torch
 from . import layout as L
 from .compiled_lanes import NotLanes
 from .kernel_cache import cache_dir, compiler, load_library, verified
+from .reference import initial_estimate
 from .sweep_kernel import _Emitter
 
 log = logging.getLogger(__name__)
@@ -75,14 +78,19 @@ class StepCodegenError(ValueError):
 # ---- the maps, traced ------------------------------------------------------------------------
 
 def _maps(observer, controller):
-    """``name -> (fn, inputs [(C name, rows)], outputs [(C name, rows)])`` of the three maps."""
+    """``name -> (fn, inputs [(C name, rows)], outputs [(C name, rows)])`` of the four maps."""
     X, U, Y, R, T, P = L.XH_DIM, L.U_DIM, L.Y_DIM, L.REF_DIM, L.G_THETA.stop - L.G_THETA.start, \
         L.G_PSI.stop - L.G_PSI.start
 
     def control(xh, r, theta):
         return controller.step(xh, r, theta), controller.desired(xh, r, theta).reshape(-1, 9)
 
+    def initial(y, r):  # OnlineController.initial_estimate at the reference's velocity and acceleration
+        return (initial_estimate(y[:, L.Y_P], r[:, L.R_V], y[:, L.Y_R], y[:, L.Y_W], r[:, L.R_A], observer.m,
+                                 observer.g),)
+
     return {
+        "initial": (initial, [("y", Y), ("r", R)], [("xh", X)]),
         "predict": (lambda xh: (observer.predicted_measurement(xh),), [("xh", X)], [("y", Y)]),
         "observe": (lambda xh, u, y, psi: (observer.step(xh, u, y, psi),),
                     [("xh", X), ("u", U), ("y", Y), ("psi", P)], [("xh_out", X)]),
@@ -233,7 +241,10 @@ extern "C" {{
 #endif  /* METATUNE_STEP_H */
 """
 
-_DECLS = """/* {E}: the measurement the observer predicts for its next step (coasting: no fresh sample) */
+_DECLS = """/* {E}: the estimate a flight starts from: measurement y (pose, rate), the velocity and
+ * acceleration of reference sample r, no disturbance, the wrench that holds that acceleration */
+void mt_initial_{S}(const {E}* y, const {E}* r, {E}* xh);
+/* {E}: the measurement the observer predicts for its next step (coasting: no fresh sample) */
 void mt_predict_{S}(const {E}* xh, {E}* y);
 /* {E}: the observer update xh_out = o(xh, u, y; psi) */
 void mt_observe_{S}(const {E}* xh, const {E}* u, const {E}* y, const {E}* psi, {E}* xh_out);
@@ -355,6 +366,7 @@ extern "C" {{
 """
 
 _DEFS = """
+void mt_initial_{S}(const {E}* y, const {E}* r, {E}* xh) {{ initial<{E}>(y, r, xh); }}
 void mt_predict_{S}(const {E}* xh, {E}* y) {{ predict<{E}>(xh, y); }}
 void mt_observe_{S}(const {E}* xh, const {E}* u, const {E}* y, const {E}* psi, {E}* xh_out) {{
     observe<{E}>(xh, u, y, psi, xh_out);
@@ -393,7 +405,7 @@ def step_sources(observer, controller, dtypes=(torch.float64, torch.float32)) ->
     d = _dims()
     decls = "\n".join(_DECLS.format(E=_CTYPES[t][0], S=_CTYPES[t][1]) for t in dtypes)
     header = _HEADER.format(header=HEADER_NAME, describe=_describe(observer, controller), decls=decls, **d)
-    funcs = "\n".join(_function(name, *graphs[name]) for name in ("predict", "observe", "control"))
+    funcs = "\n".join(_function(name, *graphs[name]) for name in ("initial", "predict", "observe", "control"))
     defs = "\n".join(_DEFS.format(E=_CTYPES[t][0], S=_CTYPES[t][1]) for t in dtypes)
     source = _PRELUDE.format(source=SOURCE_NAME, header=HEADER_NAME) + funcs + _COMPOSE.format(defs=defs, **d)
     return header, source

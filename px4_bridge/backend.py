@@ -60,9 +60,10 @@ from . import leadin
 from .clock import Clock
 from .convert import yaw_from_R
 from .link import DEFAULT_URL, LinkError, MavLink, VehicleStuck
-from .offboard import (Interrupted, LeftOffboard, OffboardConfig, OffboardLoop, OffboardSession, ParamsRefused,
+from .offboard import (ONBOARD, Interrupted, LeftOffboard, OffboardConfig, OffboardLoop, OffboardSession, ParamsRefused,
                        abort_for, flight_statuses, handover, make_abort, new_record)
 from . import environment
+from .onboard_loop import OnboardLoop, OnboardSession
 from .params import OriginalsRefused, OriginalsStore, ParamClient, ParamError
 
 log = logging.getLogger(__name__)
@@ -201,14 +202,16 @@ class PX4Backend:
         except OriginalsRefused as e:   # a stale or foreign originals file in the run dir: nothing written
             raise BackendError(f"px4: {e}") from None
         airframe = self.vehicle or artefact.vehicle
-        loop = OffboardLoop(link, artefact, cfg, params, airframe)
+        onboard = cfg.mode == ONBOARD
+        loop = (OnboardLoop if onboard else OffboardLoop)(link, artefact, cfg, params, airframe)
         aux = artefact if (artefact.is_policy or artefact.gains.shape[0] == 1) else replace(artefact,
                                                                                             gains=artefact.gains[:1])
         # the flown step (OnlineController's generated C++, step_codegen) is generated and built
         # here, once per process and loop configuration (aux and artefact share it: they differ
         # only in gains): it takes seconds, never mid-flight
         OnlineController(aux, 1)
-        session = OffboardSession(link, cfg, airframe, params)
+        session = OnboardSession(link, cfg, airframe, params, loop) if onboard else \
+            OffboardSession(link, cfg, airframe, params)
         recs = [None] * B
         self._done = [False] * B
         aborted, reason, values, clamped, rates, truth = None, None, {}, [], {}, False
@@ -225,6 +228,8 @@ class PX4Backend:
                 raise make_abort(ParamsRefused, f"PX4 did not take the gains: {e}") from None
             est = environment.wait_ready(env, link)
             plan = self._plan(tasks, est)
+            if onboard:
+                loop.set_plan(plan, aux, artefact, tasks.n_steps)
             session.enter()
             loop.start_gain_streaming()
             self._fly_all(loop, aux, artefact, tasks, recs, plan)
@@ -240,6 +245,8 @@ class PX4Backend:
             interrupted = isinstance(e, KeyboardInterrupt)
         finally:
             loop.stop_gain_streaming()
+            if onboard:
+                loop.close()
             self._flights += 1
         if aborted is not None:
             reason = str(aborted)
@@ -249,7 +256,8 @@ class PX4Backend:
         self.restore_params(wait=halt is None)
         env.stop()
         info = {"backend": self.name, "url": self.url, "mode": cfg.mode, "type_mask": loop.type_mask,
-                "setpoint_rate_hz": 1.0 / (loop.send_every * dt), "telemetry_requested": rates,
+                "setpoint_rate_hz": 0.0 if onboard else 1.0 / (loop.send_every * dt), "telemetry_requested": rates,
+                **(loop.info() if onboard else {}),
                 "truth_source": "hil_state_quaternion" if truth else "estimate",
                 "truth_frame": link.truth_frame.how, "mc_params": values, "mc_clamped": clamped,
                 "ticks": loop.ticks, "overruns": loop.overruns, "stale_estimates": loop.stale, "coasted_ticks": loop.coasted,

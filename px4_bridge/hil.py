@@ -398,6 +398,10 @@ def main(argv=None) -> int:
     ap.add_argument("--start-timeout", type=float, default=90.0)
     ap.add_argument("--jobs", type=int, default=2, help="make -j for a build")
     ap.add_argument("--logs", default=None, metavar="DIR", help="save each flight's per-tick log (.npz) here")
+    ap.add_argument("--mode", default=None, choices=("rates", "attitude", "onboard"),
+                    help="how the tuned loop flies (default rates): the companion's setpoints (rates, attitude), or "
+                         "inside PX4 (onboard: the metatune_onboard module, a build with sitl build --onboard); "
+                         "the same as --offboard mode=...")
     ap.add_argument("--offboard", action="append", default=[], metavar="KEY=VALUE",
                     help="an OffboardConfig setting (repeatable; conf/backend/px4.yaml lists them), e.g. settle_s=0.5")
     ap.add_argument("-v", "--verbose", action="store_true")
@@ -414,6 +418,10 @@ def main(argv=None) -> int:
     try:
         from .offboard import OffboardConfig, parse_setting
         a.offboard = dict(parse_setting(x) for x in a.offboard)
+        if a.mode is not None:
+            if a.offboard.get("mode", a.mode) != a.mode:
+                raise ValueError(f"--mode {a.mode} and mode={a.offboard['mode']} disagree")
+            a.offboard["mode"] = a.mode
         OffboardConfig.from_kwargs({"state_source": a.state_source, **a.offboard})
     except ValueError as e:
         ap.error(f"--offboard: {e}")

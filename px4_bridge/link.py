@@ -53,7 +53,7 @@ M = mavutil.mavlink
 
 MSG_IDS = {"HEARTBEAT": 0, "ATTITUDE": 30, "ATTITUDE_QUATERNION": 31, "LOCAL_POSITION_NED": 32,
            "GPS_GLOBAL_ORIGIN": 49, "ATTITUDE_TARGET": 83, "HIL_STATE_QUATERNION": 115,
-           "EXTENDED_SYS_STATE": 245, "ODOMETRY": 331, "AUTOPILOT_VERSION": 148}
+           "EXTENDED_SYS_STATE": 245, "ODOMETRY": 331, "AUTOPILOT_VERSION": 148, "DEBUG_FLOAT_ARRAY": 350}
 
 # The message types ``MavLink._handle`` uses; on a UDP server link (``udpin:``, PX4's offboard
 # port) every other type is dropped on its header before pymavlink decodes it (``decode="used"``):
@@ -62,7 +62,7 @@ MSG_IDS = {"HEARTBEAT": 0, "ATTITUDE": 30, "ATTITUDE_QUATERNION": 31, "LOCAL_POS
 # counted (``MavLink.counts``, from the header), so ``message_rates`` sees them.
 WANTED = frozenset(MSG_IDS[n] for n in ("HEARTBEAT", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "GPS_GLOBAL_ORIGIN",
                                         "HIL_STATE_QUATERNION", "EXTENDED_SYS_STATE", "ODOMETRY",
-                                        "AUTOPILOT_VERSION")) | frozenset(
+                                        "AUTOPILOT_VERSION", "DEBUG_FLOAT_ARRAY")) | frozenset(
     (22, 77, 253))  # PARAM_VALUE, COMMAND_ACK, STATUSTEXT
 
 
@@ -406,6 +406,22 @@ class MavLink:
             if self.peer_address is not None:
                 self.conn.clients = {self.peer_address}
             getattr(self.conn.mav, name + "_send")(*args)
+
+    @property
+    def mav(self):
+        """pymavlink's encoder of this connection (``mav.<name>_encode``), for :meth:`send_message`."""
+        if self.conn is None:
+            raise LinkError("link is not connected")
+        return self.conn.mav
+
+    def send_message(self, msg):
+        """Send an encoded pymavlink message (``link.mav.<name>_encode(...)``) under the I/O lock."""
+        if self.conn is None:
+            raise LinkError("link is not connected")
+        with self._io:
+            if self.peer_address is not None:
+                self.conn.clients = {self.peer_address}
+            self.conn.mav.send(msg)
 
     def time_boot_ms(self) -> int:
         return int(self.clock.now() * 1e3) & 0xFFFFFFFF

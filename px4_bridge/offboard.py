@@ -57,13 +57,16 @@ _WHY = {"MC_YAW_TQ_CUTOFF": "PX4's 2 Hz low-pass of the yaw torque would lag the
 
 
 STATE_SOURCES = ("gps", "mocap")
+ONBOARD = "onboard"
+MODES = (*setpoints.MODES, ONBOARD)   # the setpoint forms, and the loop inside PX4
 
 
 @dataclass
 class OffboardConfig:
     """Settings of the offboard loop (times in vehicle seconds, see ``clock.py``)."""
 
-    mode: str = "rates"               # "attitude": type_mask 7 (R_d + thrust); "rates": 128 (Ω + thrust)
+    mode: str = "rates"               # "attitude": type_mask 7 (R_d + thrust); "rates": 128 (Ω + thrust);
+                                      # "onboard": the loop runs in PX4's metatune_onboard module (onboard_loop.py)
     setpoint_rate_hz: float = 200.0   # SET_ATTITUDE_TARGET rate, >= 50 (a divisor of 1/dt; above: every tick)
     estimate_rate_hz: float = 125.0   # ODOMETRY asked for: EKF2's 8 ms output period (PX4 gives <= ~124 Hz)
     truth_rate_hz: float = 50.0       # HIL_STATE_QUATERNION (SIH ground truth); 0: not asked for
@@ -114,10 +117,14 @@ class OffboardConfig:
                                       # noise (0.5/1.7/1.4 m/s^2 per axis) put the estimate 2/4/3 cm from the
                                       # truth in flight while the fused state was within 6-9 mm of the mocap
     ekf2_tau_vel: float = 0.1         # EKF2_TAU_VEL (s), the same filter's velocity time constant; 0: PX4's (0.25)
+    onboard_lead_s: float = 0.1       # mode onboard: s of reference sent ahead of PX4's clock (module holds 0.32 s)
+    onboard_state_rate_hz: float = 100.0  # mode onboard: mt_state (DEBUG_FLOAT_ARRAY) rate asked for
+    onboard_gains_timeout_s: float = 0.25  # mode onboard, a policy: the module falls back when its gains are older
+    onboard_ready_timeout: float = 3.0     # mode onboard: s to wait for the module to report READY
 
     def __post_init__(self):
-        if self.mode not in setpoints.MODES:
-            raise ValueError(f"offboard.mode must be one of {sorted(setpoints.MODES)}, got {self.mode!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"offboard.mode must be one of {list(MODES)}, got {self.mode!r}")
         if not self.setpoint_rate_hz >= 50.0:
             raise ValueError(f"offboard.setpoint_rate_hz must be >= 50 Hz, got {self.setpoint_rate_hz}")
         if self.pace not in PACES:
@@ -207,7 +214,7 @@ class OffboardSession:
 
     def __init__(self, link: MavLink, cfg: OffboardConfig, vehicle, params: ParamClient):
         self.link, self.cfg, self.vehicle, self.params = link, cfg, vehicle, params
-        self.type_mask = setpoints.MODES[cfg.mode]
+        self.type_mask = setpoints.MODES.get(cfg.mode)   # None: onboard (no setpoints)
         self.active = False
         self._yaw = 0.0
 
@@ -226,18 +233,22 @@ class OffboardSession:
         streamer = SetpointStreamer(self.link, lambda: self._level(0.0), 50.0).start()
         try:
             self.link.clock.sleep(self.cfg.prestream_s)
-            kw = dict(timeout=self.cfg.command_timeout, retries=self.cfg.command_retries)
-            self.link.set_mode("OFFBOARD", **kw)
-            self.link.wait_mode("OFFBOARD", 2.5)
-            self.link.arm(**kw)
-            self.link.wait_armed(True, 2.5)
-            self.active = True
+            self._offboard_and_arm()
             log.info("OFFBOARD and armed (type_mask %d)", self.type_mask)
         except BaseException:
             streamer.stop()
             self._cleanup_after_failed_entry()
             raise
         streamer.stop()
+
+    def _offboard_and_arm(self):
+        """DO_SET_MODE OFFBOARD, then arm, each confirmed (the offboard signal already streams)."""
+        kw = dict(timeout=self.cfg.command_timeout, retries=self.cfg.command_retries)
+        self.link.set_mode("OFFBOARD", **kw)
+        self.link.wait_mode("OFFBOARD", 2.5)
+        self.link.arm(**kw)
+        self.link.wait_armed(True, 2.5)
+        self.active = True
 
     def _cleanup_after_failed_entry(self):
         try:
@@ -322,7 +333,7 @@ class OffboardLoop:
         self.send_every = send_every(cfg.setpoint_rate_hz, self.dt)
         if 1.0 / (self.send_every * self.dt) < 50.0 - 1e-9:
             raise ValueError(f"setpoint rate {1 / (self.send_every * self.dt):.1f} Hz < 50 Hz at dt = {self.dt} s")
-        self.type_mask = setpoints.MODES[cfg.mode]
+        self.type_mask = setpoints.MODES.get(cfg.mode)   # None: onboard (no setpoints)
         self.cos_tilt = math.cos(math.radians(cfg.max_tilt_deg))
         self.streamer: Optional[GainStreamer] = None
         self.rate_gain = None
@@ -443,11 +454,7 @@ class OffboardLoop:
         gains = ctl.gains
         if not bool(torch.isfinite(u).all()):
             raise make_abort(Diverged, "non-finite command", cfg.on_divergence)
-        err = float(np.linalg.norm(s.p - r[0, L.R_P].numpy()))
-        if err > cfg.max_pos_error:
-            raise make_abort(Diverged, f"position error {err:.2f} m > {cfg.max_pos_error} m", cfg.on_divergence)
-        if s.R[2, 2] < self.cos_tilt:
-            raise make_abort(Diverged, f"tilt beyond {cfg.max_tilt_deg} deg", cfg.on_divergence)
+        self._check_divergence(s, r)
         sent = _NO_SETPOINT  # what went to PX4 this tick (rates mode): Ω_sp rad/s FRD, thrust 0..1
         if k % self.send_every == 0:
             if cfg.mode == "attitude":
@@ -464,17 +471,32 @@ class OffboardLoop:
             self.streamer.update(g[L.G_KR], g[L.G_KW])
         self.ticks += 1
         if record is not None:
-            tr = truth_at(link, cfg, now, t_tick)
-            record["pos_est"].append(s.p)
-            record["pos_true"].append(tr.p if tr is not None else np.full(3, np.nan))
-            record["att_true"].append(tr.R.reshape(9) if tr is not None else np.full(9, np.nan))
-            record["att_est"].append(s.R.reshape(9))
-            record["gains"].append(gains[0].numpy().copy())
-            record["u"].append(u[0].numpy().copy())
-            record["xh"].append(ctl.xh[0].numpy().copy())
-            record["t_sample"].append(np.array([est.t_vehicle, est.t_rx, now]))
-            record["sp"].append(sent)
-            record["t_tick"].append(t_tick)
+            self._record(record, est, s, now, t_tick, gains[0].numpy(), u[0].numpy(), ctl.xh[0].numpy(), sent)
+
+    def _check_divergence(self, s, r):
+        """Position error and tilt of the (extrapolated) estimate ``s`` against the reference
+        sample ``r`` (1,25): a crash (:class:`Diverged`) beyond the configured bounds."""
+        cfg = self.cfg
+        err = float(np.linalg.norm(s.p - r[0, L.R_P].numpy()))
+        if err > cfg.max_pos_error:
+            raise make_abort(Diverged, f"position error {err:.2f} m > {cfg.max_pos_error} m", cfg.on_divergence)
+        if s.R[2, 2] < self.cos_tilt:
+            raise make_abort(Diverged, f"tilt beyond {cfg.max_tilt_deg} deg", cfg.on_divergence)
+
+    def _record(self, record, est, s, now, t_tick, gains, u, xh, sent):
+        """One tick of the flight log (``new_record``'s lists): estimate ``s`` at the tick, the
+        truth there, the gains, command and estimate of the loop, the sample times, the setpoint."""
+        tr = truth_at(self.link, self.cfg, now, t_tick)
+        record["pos_est"].append(s.p)
+        record["pos_true"].append(tr.p if tr is not None else np.full(3, np.nan))
+        record["att_true"].append(tr.R.reshape(9) if tr is not None else np.full(9, np.nan))
+        record["att_est"].append(s.R.reshape(9))
+        record["gains"].append(np.array(gains, dtype=np.float64))
+        record["u"].append(np.array(u, dtype=np.float64))
+        record["xh"].append(np.array(xh, dtype=np.float64))
+        record["t_sample"].append(np.array([est.t_vehicle, est.t_rx, now]))
+        record["sp"].append(sent)
+        record["t_tick"].append(t_tick)
 
 
 def parse_setting(text: str) -> tuple:

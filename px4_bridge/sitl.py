@@ -234,9 +234,19 @@ def build_venv(venv, timeout: float = 900.0) -> Path:
     return py
 
 
-def build(px4_dir, venv=None, jobs: int = 2, timeout: float = 3600.0, nice: int = 15) -> Path:
+def onboard_location(px4_dir) -> Path:
+    """Where ``build(onboard=...)`` writes the onboard module's tree (EXTERNAL_MODULES_LOCATION)."""
+    return Path(px4_dir).resolve() / "build" / "metatune_external"
+
+
+def build(px4_dir, venv=None, jobs: int = 2, timeout: float = 3600.0, nice: int = 15, onboard=None) -> Path:
     """Patch, build venv, ``make px4_sitl_sih``; returns the PX4 binary. Output goes to
-    ``<px4>/build-sitl.log``; progress (ninja's ``[n/N]``) is logged every 30 s."""
+    ``<px4>/build-sitl.log``; progress (ninja's ``[n/N]``) is logged every 30 s.
+
+    ``onboard``: an artefact (path or :class:`Artefact`) whose loop the ``metatune_onboard``
+    module is built with (``onboard_build.write_module`` into :func:`onboard_location`, passed
+    as EXTERNAL_MODULES_LOCATION); its digest is logged. A build without it keeps whichever
+    module an earlier build put in (PX4's CMake cache holds the location)."""
     px4 = Path(px4_dir).resolve()
     if not (px4 / "Makefile").exists():
         raise SitlError(f"{px4} is not a PX4-Autopilot checkout (no Makefile): run checkout first")
@@ -249,6 +259,14 @@ def build(px4_dir, venv=None, jobs: int = 2, timeout: float = 3600.0, nice: int 
     env = dict(os.environ, GIT_SUBMODULES_ARE_EVIL="1", PATH=f"{py.parent}{os.pathsep}{os.environ.get('PATH', '')}")
     env.pop("PYTHONPATH", None)
     cmd = ["make", TARGET, f"-j{jobs}"]
+    if onboard is not None:
+        from metatune_torch.artefact import Artefact, load_artefact
+
+        from .onboard_build import write_module
+        art = onboard if isinstance(onboard, Artefact) else load_artefact(str(onboard), "--onboard")
+        ext, dig = write_module(art, onboard_location(px4))
+        log.info("with the onboard module (digest %d) from %s", dig, ext)
+        cmd.append(f"EXTERNAL_MODULES_LOCATION={ext}")
     if nice and shutil.which("nice"):
         cmd = ["nice", "-n", str(nice), *cmd]
     logfile = px4 / "build-sitl.log"
@@ -473,7 +491,29 @@ class SitlProcess:
             self.stop()
             raise
         log.info("PX4 SITL ready in %.1f s (PID %d, log %s)", time.monotonic() - t0, self._proc.pid, self.logfile)
+        if self.onboard_built:
+            try:
+                self.start_onboard()
+            except BaseException:
+                self.stop()
+                raise
         return self
+
+    @property
+    def onboard_built(self) -> bool:
+        """Whether this build has the metatune_onboard module (``build --onboard``)."""
+        return (self.build_dir / "bin" / "px4-metatune_onboard").exists()
+
+    def start_onboard(self, timeout: float = 10.0):
+        """``metatune_onboard start`` in the running PX4 (its client command, this instance). The
+        module stays IDLE, publishing nothing to PX4, until a companion streams to it; a
+        companion-mode flight does not notice it."""
+        cmd = [str(self.build_dir / "bin" / "px4-metatune_onboard"), "--instance", str(self.instance), "start"]
+        res = subprocess.run(cmd, cwd=self.rootfs, capture_output=True, text=True, timeout=timeout)
+        out = (res.stdout + res.stderr).strip()
+        if res.returncode != 0 and "already running" not in out:
+            raise SitlError(f"metatune_onboard did not start ({res.returncode}): {out[-500:]}")
+        log.info("metatune_onboard started in PX4 instance %d", self.instance)
 
     def _wait_ready(self, t0: float, timeout: float, wait_heartbeat: bool):
         deadline = t0 + timeout
@@ -571,6 +611,8 @@ def main(argv=None) -> int:
     p.add_argument("--venv", default=None, help="venv for PX4's Python build deps (default <px4>/../px4-build-venv)")
     p.add_argument("--timeout", type=float, default=3600.0, help="s for the whole build (default 3600)")
     p.add_argument("--nice", type=int, default=15, help="nice level of make (default 15; 0: none)")
+    p.add_argument("--onboard", default=None, metavar="ARTEFACT",
+                   help="also build the metatune_onboard module flying this artefact's loop (backend.mode=onboard)")
     p = common(sub.add_parser("start", help="start a fresh SIH quad-X and wait until it is ready"), True)
     p.add_argument("--speed-factor", type=float, default=None,
                    help="PX4_SIM_SPEED_FACTOR (lockstep; give the bridge the same time_scale)")
@@ -585,7 +627,7 @@ def main(argv=None) -> int:
         if a.cmd == "checkout":
             checkout(a.px4, a.mirrors, a.timeout)
         elif a.cmd == "build":
-            build(a.px4, a.venv, a.jobs, a.timeout, a.nice)
+            build(a.px4, a.venv, a.jobs, a.timeout, a.nice, a.onboard)
         elif a.cmd == "start":
             SitlProcess(a.px4, a.speed_factor, instance=a.instance).start(a.timeout)
         elif a.cmd == "stop":
@@ -597,7 +639,7 @@ def main(argv=None) -> int:
             if st["log_tail"]:
                 log.info("log tail:\n%s", st["log_tail"])
             return 0 if st["running"] else 3
-    except SitlError as e:
+    except (SitlError, ValueError) as e:
         log.error("%s", e)
         return 1
     return 0

@@ -101,3 +101,35 @@ def test_default_gains_fly_a_circle_on_px4_sitl(tmp_path, caplog):
     for n in MC:
         assert math.isclose(after[n], before[n], rel_tol=1e-6, abs_tol=1e-6), (n, before[n], after[n])
     assert "Ready for takeoff" in px4_log
+
+
+def test_the_onboard_module_flies_a_circle_inside_px4_sitl(tmp_path):
+    """backend.mode=onboard on a build with the module (``sitl build --onboard <artefact>`` for a
+    loop like the default gains' one; skipped otherwise): the default gains fly the same 2D circle
+    inside PX4, at speed factor 1 whatever the load (the loop runs on PX4's clock; the companion
+    only streams ahead), and PX4 lands and disarms."""
+    from px4_bridge.backend import PX4Backend
+    from px4_bridge.onboard_build import sources
+
+    sitl = SitlProcess(PX4_DIR, instance=INSTANCE)
+    if not sitl.onboard_built:
+        pytest.skip("this PX4 build has no metatune_onboard module (python -m px4_bridge.sitl build --onboard ...)")
+    art = Artefact(mode="adj_fixed", vehicle=SIH_QUADX, dt=DT, gains=torch.tensor(DEFAULT_GAINS, dtype=torch.float64))
+    tasks = cell_tasks([(2.0, 0, "circle_2d")], [0], int(round(5.0 / DT)), DT)
+    sitl.start(timeout=90.0)
+    be = PX4Backend(sitl.url, vehicle=SIH_QUADX, originals_file=str(tmp_path / "originals.json"), mode="onboard",
+                    state_source="mocap")
+    try:
+        fl = be.fly(art, tasks)
+    finally:
+        be.close()
+        sitl.stop()
+    info = fl.info
+    if fl.statuses() == ["aborted:onboard_refused"]:
+        pytest.skip(f"the module was built for another loop than the default gains' (digest "
+                    f"{sources(art).digest}): {info.get('aborted')}")
+    assert fl.statuses() == ["ok"], (fl.statuses(), info.get("aborted"))
+    assert fl.halt is None and info["onboard_last_state"] in ("IDLE", "ENGAGED")
+    assert info["onboard_fallbacks"] == 0
+    assert math.isfinite(info["rmse_truth"][0]) and info["rmse_truth"][0] < 0.5, info["rmse_truth"]
+    assert info["params_left_changed"] == {}

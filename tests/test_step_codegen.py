@@ -335,3 +335,29 @@ def test_a_built_step_loads_from_the_cache_without_tracing(tmp_path, monkeypatch
     with pytest.raises(AssertionError):  # another limit: another library (it must trace)
         monkeypatch.setattr(sc, "step_sources", lambda *a, **k: (_ for _ in ()).throw(AssertionError("traced")))
         sc.FlownStep.of(obs, GeometricController(SIH_QUADX, ControllerLimits(tilt_max_deg=40.0)))
+
+
+@pytest.mark.parametrize("vehicle", [SIH_QUADX, X500])
+def test_initial_estimate_is_the_online_controllers(vehicle):
+    """``mt_initial`` (the estimate an onboard flight starts from) = ``OnlineController.initial_estimate``
+    at the reference sample's velocity and acceleration, to 1e-12 in float64."""
+    import ctypes
+
+    obs, ctl = ExtendedStateObserver(vehicle, 0.005, saturation=True), GeometricController(vehicle)
+    step = _step(obs, ctl)
+    fn = step.lib.mt_initial_f64
+    fn.argtypes, fn.restype = [ctypes.c_void_p] * 3, None
+    g = np.random.default_rng(11)
+    art = Artefact(mode="adj_fixed", vehicle=vehicle, dt=0.005, gains=torch.tensor(DEFAULT_GAINS))
+    online = OnlineController(art, engine="torch")
+    for trial in range(8):
+        y = torch.zeros(1, L.Y_DIM, dtype=torch.float64)
+        y[:, L.Y_P] = torch.as_tensor(g.normal(0, 3, (1, 3)))
+        y[:, L.Y_R] = _rot(g, 1, 0.6).reshape(1, 9)
+        y[:, L.Y_W] = torch.as_tensor(g.normal(0, 1, (1, 3)))
+        r = torch.as_tensor(g.normal(0, 2, (1, L.REF_DIM)))
+        r[:, L.R_A] *= 3.0 if trial % 2 else 0.1  # up to beyond 1 g
+        xh = torch.full((1, L.XH_DIM), float("nan"), dtype=torch.float64)
+        fn(_ptr(y), _ptr(r), _ptr(xh))
+        want = online.initial_estimate(y, r[:, L.R_V], r[:, L.R_A])
+        np.testing.assert_allclose(xh.numpy(), want.numpy(), rtol=0, atol=TOL)

@@ -15,6 +15,9 @@ backend:
   time_scale: 1.0                 # vehicle s per wall s: PX4_SIM_SPEED_FACTOR (lockstep SIH), 1 = real time
   mode: rates                     # rates: SET_ATTITUDE_TARGET type_mask 128 (body rates + thrust)
                                   # attitude: type_mask 7 (attitude + thrust)
+                                  # onboard: the loop runs inside PX4 (metatune_onboard module, a build
+                                  # with `python -m px4_bridge.sitl build --onboard <artefact>`); the
+                                  # companion streams the reference and gains (px4_bridge/onboard_loop.py)
   setpoint_rate_hz: 200.0         # >= 50, a divisor of the artefact's control rate (above it: every tick);
                                   # every tick, as trained: a 10 ms hold halved the policy's gain on the peer
   estimate_rate_hz: 125.0         # ODOMETRY asked for: PX4's EKF output rate (8 ms), so no sample is
@@ -56,6 +59,10 @@ backend:
                                   # published estimate follows the fused one: at 0.25 s SIH's accelerometer noise
                                   # kept it 2-4 cm from the truth in flight; px4_bridge/mocap.py)
   ekf2_tau_vel: 0.1               # EKF2_TAU_VEL (s), 0: PX4's 0.25
+  onboard_lead_s: 0.1             # mode onboard: s of reference sent ahead of PX4's clock
+  onboard_state_rate_hz: 100.0    # mode onboard: the module's mt_state (DEBUG_FLOAT_ARRAY) rate asked for
+  onboard_gains_timeout_s: 0.25   # mode onboard, a policy: the module falls back when its gains are older
+  onboard_ready_timeout: 3.0      # mode onboard: s to wait for the module to report READY
   originals_file: null            # where the MC_* originals are kept (null: <run dir>/px4_params_original.json);
                                   # after a kill -9: python -m px4_bridge.restore <that file>
   crash:

@@ -1,4 +1,9 @@
-"""``python -m px4_bridge.peer``: run the PX4-like peer (``vehicle.Px4Peer``) until Ctrl-C or ``--duration``."""
+"""``python -m px4_bridge.peer``: run the PX4-like peer (``vehicle.Px4Peer``) until Ctrl-C or ``--duration``.
+
+``--onboard <artefact.pt>``: as a PX4 built with the ``metatune_onboard`` module for that
+artefact's loop (``onboard.OnboardModule``; fly the peer at a multiple of the module's rate,
+e.g. ``--rate 200`` for a 5 ms artefact, for the module's commands to be held exactly a tick).
+"""
 from __future__ import annotations
 
 import argparse
@@ -31,6 +36,10 @@ def main(argv=None):
                          "(DIR in: from the companion, out: to it; repeatable)")
     ap.add_argument("--uid", type=lambda v: int(v, 0), default=None, help="board uid in AUTOPILOT_VERSION (0x...)")
     ap.add_argument("--autosave-s", type=float, default=None, help="s one parameter autosave lasts")
+    ap.add_argument("--onboard", metavar="ARTEFACT.pt", default=None,
+                    help="run the metatune_onboard module for this artefact's loop (issue 23)")
+    ap.add_argument("--onboard-land", action="store_true",
+                    help="the module's -l option: AUTO.LAND (not AUTO.LOITER) on a stale stream")
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -41,6 +50,14 @@ def main(argv=None):
     except ValueError:
         ap.error("--param takes NAME=VALUE")
     extra = {k: v for k, v in (("uid", a.uid), ("autosave_s", a.autosave_s)) if v is not None}
+    if a.onboard_land and a.onboard is None:
+        ap.error("--onboard-land needs --onboard")
+    if a.onboard is not None:
+        from metatune_torch.artefact import load_artefact
+        try:
+            extra.update(onboard=load_artefact(a.onboard), onboard_land=a.onboard_land)
+        except (OSError, ValueError) as e:
+            ap.error(f"--onboard {a.onboard}: {e}")
     try:
         peer = Px4Peer(a.remote_port, a.local_port, time_scale=a.time_scale, rate_hz=a.rate, loss=a.loss,
                        delay=a.delay, jitter=a.jitter, seed=a.seed, boot_delay=a.boot_delay, est_bias=tuple(a.est_bias),

@@ -21,7 +21,10 @@ companion, as from PX4. The
 estimate (``peer.est``: vehicle time, p, v, R, Ω) feeds ATTITUDE, ATTITUDE_QUATERNION,
 LOCAL_POSITION_NED and ODOMETRY (velocity in MAV_FRAME_LOCAL_NED, as v1.14+);
 HIL_STATE_QUATERNION is the plant's true state, geodetic about the home position (SIH's
-ground truth), GPS_GLOBAL_ORIGIN the estimator's origin (= home).
+ground truth), GPS_GLOBAL_ORIGIN the estimator's origin (= home). DEBUG_FLOAT_ARRAY is the onboard
+module's newest ``mt_state`` (``onboard.py``; only with the module, as PX4 streams it only
+once ``debug_array`` has a publisher), each module tick's at most once, as PX4's stream sends
+each ``debug_array`` publication once.
 """
 from __future__ import annotations
 
@@ -35,7 +38,8 @@ from .link import mavlink as M
 
 DEFAULT_RATES = {"HEARTBEAT": 1.0, "ATTITUDE": 100.0, "ATTITUDE_QUATERNION": 50.0, "LOCAL_POSITION_NED": 30.0,
                  "ODOMETRY": 30.0, "EXTENDED_SYS_STATE": 5.0, "ATTITUDE_TARGET": 10.0,
-                 "HIL_STATE_QUATERNION": 0.0, "GPS_GLOBAL_ORIGIN": 0.0}
+                 "HIL_STATE_QUATERNION": 0.0, "GPS_GLOBAL_ORIGIN": 0.0,
+                 "DEBUG_FLOAT_ARRAY": 0.0}  # nothing publishes debug_array; with the onboard module 10 Hz (vehicle.py)
 # the rest of PX4 v1.16's onboard-mode defaults that SITL SIH fills (module docstring), Hz
 PX4_STREAMS = {"TIMESYNC": 10.0, "HIGHRES_IMU": 50.0, "ALTITUDE": 10.0, "GLOBAL_POSITION_INT": 50.0,
                "GPS_RAW_INT": 10.0, "POSITION_TARGET_LOCAL_NED": 10.0, "SERVO_OUTPUT_RAW": 10.0, "VFR_HUD": 10.0,
@@ -47,7 +51,7 @@ RAW_MESSAGES = {"CURRENT_MODE": (436, 9), "AVAILABLE_MODES": (435, 46), "LINK_NO
 MAX_RATES = {"ODOMETRY": 125.0}
 MSG_NAMES = {0: "HEARTBEAT", 30: "ATTITUDE", 31: "ATTITUDE_QUATERNION", 32: "LOCAL_POSITION_NED",
              49: "GPS_GLOBAL_ORIGIN", 83: "ATTITUDE_TARGET", 115: "HIL_STATE_QUATERNION",
-             148: "AUTOPILOT_VERSION", 245: "EXTENDED_SYS_STATE", 331: "ODOMETRY"}
+             148: "AUTOPILOT_VERSION", 245: "EXTENDED_SYS_STATE", 331: "ODOMETRY", 350: "DEBUG_FLOAT_ARRAY"}
 # AUTOPILOT_VERSION as PX4 v1.16.0 answers MAV_CMD_REQUEST_MESSAGE(148): MAVLink 2, float params,
 # param/command/mission protocols (the capability bits the bridge could ask about), version 1.16.0 release
 AUTOPILOT_CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
@@ -148,6 +152,10 @@ def emit(peer, name: str):
         vel = np.clip(np.round(x[3:6] * 100), -32767, 32767).astype(int)
         peer._send("hil_state_quaternion", int(t * 1e6), list(R_to_quat(x[6:15])), *map(float, x[15:18]),
                    int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1e3)), *map(int, vel), 0, 0, 0, 0, 0)
+    elif name == "DEBUG_FLOAT_ARRAY":  # the onboard module's latest mt_state, if it has a new one
+        msg = peer.onboard_state_message()
+        if msg is not None:
+            peer.ep.send(msg, t)
     elif name == "ATTITUDE_TARGET":
         q, rates, thrust, tm = peer.target
         peer._send("attitude_target", ms, tm, list(map(float, q)), *map(float, rates), float(thrust))

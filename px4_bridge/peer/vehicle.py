@@ -31,6 +31,20 @@ It speaks the subset of DESIGN.md §8 over real UDP on 127.0.0.1 only (``link.py
   controller's output (``control.RateControl``), in every mode;
 * PX4's takeoff handling in AUTO.LOITER / AUTO.LAND: landed, the vehicle stays on the ground
   at idle thrust (MPC_THR_MIN) unless the hold point is over 20 cm above it;
+* optionally (``onboard=<Artefact>``, ``--onboard``) PX4 built with the ``metatune_onboard``
+  module (issue 23, ``onboard.OnboardModule``): DEBUG_FLOAT_ARRAY named ``mt_*`` goes to the
+  module, which ticks at the artefact's ``dt`` on the vehicle clock; while it is READY or
+  ENGAGED it publishes ``offboard_control_mode`` (thrust_and_torque), an offboard signal like
+  a setpoint; armed in OFFBOARD with the module as the last publisher of that signal, the
+  rate and attitude loops stand aside and the allocation turns the module's normalised thrust
+  and torque into the wrench (as the rate loop's output, ``params.torque_scale``, no yaw
+  low-pass: that filter is the rate controller's); a SET_ATTITUDE_TARGET or
+  SET_POSITION_TARGET_LOCAL_NED makes the peer's loops fly again (the last
+  ``offboard_control_mode`` wins, as in PX4: the module then sees its control mode go and
+  drops to IDLE); its fall-back is a DO_SET_MODE through the commander; its ``mt_state``
+  goes out as DEBUG_FLOAT_ARRAY, the latest state each time, at 10 Hz (PX4 v1.16's
+  onboard-mode default for that stream, ``mavlink_main.cpp``, which sends only once a module
+  publishes ``debug_array``) or the rate SET_MESSAGE_INTERVAL(350) asks for;
 * optionally the clock stops of a lockstep SITL starved of CPU (``clock_stops``: at each
   given vehicle time the whole vehicle, its clock and its telemetry stand still for the given
   seconds of the peer's ``Clock`` (wall seconds at time scale 1), as PX4 SITL SIH did for
@@ -65,6 +79,7 @@ from ..convert import LocalProjection, R_from_yaw, R_to_quat, yaw_from_R
 from ..params import normalised_to_thrust, torque_scale
 from .control import AttitudeControl, PositionControl, RateControl
 from .link import PeerEndpoint, mavlink as M
+from .onboard import ControlMode, Measured, OnboardModule
 from .plant import GroundedPlant
 from .telemetry import MAX_RATES, MSG_NAMES, default_rates, emit
 
@@ -77,6 +92,8 @@ DEFAULT_UID = 0x5058_3450_4545_5201  # the peer's board uid (AUTOPILOT_VERSION.u
 # PX4's parameter autosave (src/lib/parameters/autosave.cpp, v1.16): first change -> save 300 ms
 # later, rate-limited to one save per 2 s; AUTOSAVE_S is how long one save takes here
 AUTOSAVE_DELAY, AUTOSAVE_RATE_LIMIT, AUTOSAVE_S = 0.3, 2.0, 0.05
+# PX4 v1.16's DEBUG_FLOAT_ARRAY rate on its onboard-mode link (mavlink_main.cpp, MAVLINK_MODE_ONBOARD)
+ONBOARD_STATE_HZ = 10.0
 
 
 class Px4Peer:
@@ -88,7 +105,12 @@ class Px4Peer:
                  start_yaw: float = 0.0, home=SIH_HOME, est_noise=(0.01, 0.002, 0.005, 0.01), est_bias=(0.0, 0.0, 0.0),
                  gyro_noise: float = 0.003, params: Optional[dict] = None, plant_params=None,
                  duration: Optional[float] = None, px4_streams: bool = True, clock_stops=(),
-                 uid: int = DEFAULT_UID, autosave_s: float = AUTOSAVE_S, drops=()):
+                 uid: int = DEFAULT_UID, autosave_s: float = AUTOSAVE_S, drops=(), onboard=None,
+                 onboard_land: bool = False):
+        """See the module docstring. ``onboard``: an artefact (``metatune_torch.artefact.Artefact``)
+        whose loop PX4's ``metatune_onboard`` module flies (built here, seconds), an
+        ``onboard.OnboardModule`` already built (its own options apply), or None (a PX4 without
+        the module); ``onboard_land``: the module's ``-l`` option (AUTO.LAND on a stale stream)."""
         if not (isinstance(uid, int) and 0 <= uid < 2 ** 64):
             raise ValueError(f"uid must be an integer in [0, 2^64), got {uid!r}")
         if not 0 < autosave_s < 2.0:
@@ -124,6 +146,7 @@ class Px4Peer:
         self.plant_params = plant_params
         self.att_ctl, self.rate_ctl, self.pos_ctl = (AttitudeControl(self.params), RateControl(self.params),
                                                      PositionControl(self.params))
+        self.onboard = self._onboard_module(onboard, onboard_land)
         self.ep = None
         self._stop = threading.Event()
         self._thread = None
@@ -147,10 +170,36 @@ class Px4Peer:
         self._save_at, self._saving_until, self._last_save, self._save_failed = None, -math.inf, -math.inf, False
         self.telemetry_enabled = True
         self.rates = default_rates(self.px4_streams)
+        if self.onboard is not None:  # debug_array has a publisher: PX4's onboard link streams it
+            self.rates["DEBUG_FLOAT_ARRAY"] = ONBOARD_STATE_HZ
         self.defaults = dict(self.rates)
         self._next = {k: 0.0 for k in self.rates}
         self._param_queue = []
         self.est = None
+        self._est_pub_us = 0     # vehicle µs at which self.est was published (vehicle_local_position.timestamp)
+        # the onboard module: who published offboard_control_mode last ("mavlink": a setpoint
+        # message, "module"), the control mode of this cycle, the allocator's latest normalised
+        # (thrust, torque) setpoint (PX4's allocation keeps the last one it got), the module's next tick
+        self._ocm_src, self._vcm, self._alloc_sp = None, None, None
+        self._onboard_next_us, self._state_sent_us, self._module_flew = 0, None, False
+
+    def _onboard_module(self, onboard, land: bool) -> Optional[OnboardModule]:
+        if onboard is None or isinstance(onboard, OnboardModule):
+            if onboard is None and land:
+                raise ValueError("onboard_land needs onboard (an artefact)")
+            if onboard is not None and land and not onboard.land_on_fallback:
+                raise ValueError("onboard_land: build the OnboardModule with land_on_fallback=True")
+            module = onboard
+        else:
+            module = OnboardModule(onboard, land_on_fallback=land)
+        if module is not None:
+            per = module.dt_us * 1e-6 / self.dt  # module ticks per peer step
+            if per < 1 - 1e-9 or abs(per - round(per)) > 1e-6:
+                # each peer step holds the newest setpoint: the module's commands are resampled
+                log.warning("peer at %.0f Hz, onboard module at %.0f Hz: not a whole number of peer steps per "
+                            "tick (fly the peer at a multiple of the module's rate for a faithful loop)",
+                            1 / self.dt, 1e6 / module.dt_us)
+        return module
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> "Px4Peer":
@@ -221,6 +270,8 @@ class Px4Peer:
                         self._on_message(m, t)
                 self._autosave(t)
                 self._commander(t, dt)
+                if self.onboard is not None:
+                    self._onboard_ticks(t)
                 self.plant.step(self._control(dt), np.zeros(6), dt)
                 if k % est_every == 0:
                     self._estimate(t)
@@ -278,6 +329,9 @@ class Px4Peer:
             self._attitude_target(m, t)
         elif mt == "SET_POSITION_TARGET_LOCAL_NED" and self._ours(m):
             self._position_target(m, t)
+        elif mt == "DEBUG_FLOAT_ARRAY" and self.onboard is not None:
+            # PX4's receiver routes mt_* to metatune_in, stamped with its receipt (the module ignores others)
+            self.onboard.receive(m, int(round(t * 1e6)))
 
     def _ack(self, command, result, sysid, compid):
         self._send("command_ack", command, result, 0, 0, sysid, compid)
@@ -417,10 +471,13 @@ class Px4Peer:
             self.saves.append(round(t, 3))
 
     # -- setpoints --------------------------------------------------------------------------------
-    def _signal(self, t, what):
+    def _signal(self, t, what, source: str = "mavlink"):
+        """An ``offboard_control_mode`` publication at ``t``: by the MAVLink receiver for a
+        setpoint message, or by the onboard module (``source``)."""
         if self.sp_time == -math.inf:
             self.history.append((round(t, 3), "first " + what))
         self.sp_time = t  # any setpoint keeps the offboard signal alive, in any mode
+        self._ocm_src = source
 
     def _attitude_target(self, m, t):
         self._signal(t, "SET_ATTITUDE_TARGET")
@@ -480,11 +537,74 @@ class Px4Peer:
                 and t - self.arm_time > self.params["COM_DISARM_PRFLT"]:
             self._disarm("no takeoff")
 
+    # -- the onboard module ----------------------------------------------------------------------
+    def _control_mode(self) -> ControlMode:
+        """``vehicle_control_mode`` as PX4's commander derives it: in OFFBOARD, the rate (and
+        attitude) loops are off when the last ``offboard_control_mode`` was the module's
+        (thrust_and_torque), on for a setpoint message's (attitude or body rate)."""
+        offboard = self.mode == (px4.MAIN_OFFBOARD, 0)
+        return ControlMode(self.armed, offboard, not (offboard and self._ocm_src == "module"))
+
+    def _onboard_ticks(self, t):
+        """The module's ticks due by vehicle time ``t`` s, each at its own time on the module's
+        ``dt`` grid (µs), all reading this cycle's control mode and the newest estimate."""
+        self._vcm = self._control_mode()
+        now = int(round(t * 1e6))
+        while self._onboard_next_us <= now:
+            self._onboard_tick(self._onboard_next_us, t)
+            self._onboard_next_us += self.onboard.dt_us
+
+    def _onboard_tick(self, now_us: int, t: float):
+        est = None if self.est is None else Measured(self._est_pub_us, self.est[1], self.est[3], self.est[4])
+        before = self.onboard.state
+        res = self.onboard.tick(now_us, est, self._vcm)
+        if res.state != before:
+            self.history.append((round(t, 3), "onboard " + res.state))
+        if res.offboard:
+            self._signal(t, "offboard_control_mode (metatune_onboard)", source="module")
+        if res.setpoint is not None:
+            self._alloc_sp = (res.setpoint.thrust, res.setpoint.torque)
+        if res.mode_command is not None:
+            # vehicle_command DO_SET_MODE from inside PX4: the commander's path, no ack
+            main, sub = res.mode_command
+            result = self._command(M.MAV_CMD_DO_SET_MODE, [M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0],
+                                   t)
+            if result != M.MAV_RESULT_ACCEPTED:
+                log.warning("peer: the onboard module's %s was refused (%d)", px4.mode_name(main, sub), result)
+
+    def _module_flies(self) -> bool:
+        vcm = self._vcm
+        return (self.onboard is not None and vcm is not None and vcm.armed and vcm.offboard_enabled
+                and not vcm.rates_enabled and vcm.allocation_enabled)
+
+    def _allocated(self, thrust: float, torque_n) -> np.ndarray:
+        """The wrench [f N, τ N·m body FRD] of normalised thrust and torque (PX4's allocation)."""
+        return np.concatenate(([normalised_to_thrust(thrust, self.vehicle)], self.S * np.asarray(torque_n)))
+
+    def onboard_state_message(self):
+        """The module's newest ``mt_state`` not yet sent (PX4's DEBUG_FLOAT_ARRAY stream sends a
+        ``debug_array`` publication once), or None."""
+        pub = None if self.onboard is None else self.onboard.published
+        if pub is None or pub.t_us == self._state_sent_us:
+            return None
+        self._state_sent_us = pub.t_us
+        return self.onboard.state_message(self.ep.enc)
+
     def _control(self, dt) -> np.ndarray:
         """The wrench [f N, τ N·m] PX4's loops command this tick (zero when disarmed)."""
         if not self.armed:
             self.target = (self.target[0], np.zeros(3), 0.0, self.target[3])
             return np.zeros(4)
+        if self._module_flies():
+            # the rate controller does not run; the allocator holds the newest setpoint it got
+            self._module_flew = True
+            thrust, torque_n = self._alloc_sp if self._alloc_sp is not None else (0.0, np.zeros(3))
+            return self._allocated(thrust, torque_n)
+        if self._module_flew:
+            # PX4's gyro derivative runs on regardless; ours restarts rather than differentiate
+            # across the module's flight (the integrator and yaw filter hold, as PX4's do)
+            self._module_flew = False
+            self.rate_ctl._W_prev, self.rate_ctl._dW = None, np.zeros(3)
         x = self.plant.state
         R, W = x[6:15].reshape(3, 3), x[15:18] + self.rng.normal(0.0, self.gyro_noise, 3)
         est = self.est
@@ -520,7 +640,8 @@ class Px4Peer:
             rates = self.att_ctl.update(R, q_d, yaw_ff)
         torque_n = self.rate_ctl.update(W, rates, dt, self.landed)
         self.target = (q_d if q_d is not None else self.target[0], rates, thrust, tm)
-        return np.concatenate(([normalised_to_thrust(thrust, self.vehicle)], self.S * torque_n))
+        self._alloc_sp = (thrust, torque_n)
+        return self._allocated(thrust, torque_n)
 
     def _estimate(self, t):
         n = self.rng.normal(0.0, 1.0, 9) * self.est_noise
@@ -528,6 +649,7 @@ class Px4Peer:
         v = self.plant.state[3:6] + self.rng.normal(0.0, self.vel_noise, 3)
         lat = self.plant.params.latency
         self.est = (max(t - lat, 0.0), y[0:3] + self.est_bias, v, y[3:12].reshape(3, 3), y[12:15])
+        self._est_pub_us = int(round(t * 1e6))
 
     # -- telemetry ---------------------------------------------------------------------------------
     def _telemetry(self, t):
