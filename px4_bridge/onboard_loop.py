@@ -40,6 +40,7 @@ import torch
 
 from metatune_torch import layout as L
 from metatune_torch.online import OnlineController
+from metatune_torch.reference import initial_estimate
 
 from . import leadin, setpoints
 from . import onboard_protocol as proto
@@ -230,6 +231,7 @@ class OnboardLoop(OffboardLoop):
     def set_plan(self, plan, aux, art, n_steps: int):
         """The flight plan ``[(chunk, task index or None)]`` as one stream; fixed gains per tick."""
         self._plan_ref = torch.cat([c.ref for c, _ in plan]).numpy()
+        self._plan_task = torch.cat([c.task_k for c, _ in plan]).numpy()
         if art.is_policy:
             return
         per = []
@@ -287,11 +289,8 @@ class OnboardLoop(OffboardLoop):
         age = self.pacer.age(est, t_tick)
         s = est.extrapolated(t_tick, cfg.extrapolate_max, age=age)
         engaged = st is not None and st.state == "ENGAGED"  # else its x̂ is not this flight's
-        xh = torch.as_tensor(st.xh)[None] if engaged else None
         if self.art.is_policy:
-            y = torch.as_tensor(st.y if engaged else s.y())[None]
-            gains = ctl.gains_only(y, xh if xh is not None else ctl.initial_estimate(y, r[:, L.R_V], r[:, L.R_A]),
-                                   r, f)
+            gains = ctl.gains_only(*self._features_input(st if engaged else None, s, r, f))
             if k % self.art.period_steps == 0:
                 self.send_gains(gains[0].numpy(), self._t0_us + K * self.stream.dt_us)
         else:
@@ -302,6 +301,23 @@ class OnboardLoop(OffboardLoop):
         if record is not None:  # the module's command and estimate as it last reported them
             self._record(record, est, s, now, t_tick, gains[0].numpy(), st.u if engaged else _NAN_U,
                          st.xh if engaged else _NAN_XH, _NO_SETPOINT)
+
+    def _features_input(self, st, s, r, f) -> tuple:
+        """``(y, x̂, r, task_k)`` for the policy's features: the module's own measurement and
+        estimate with the reference sample *they* were computed at (the plan's sample at the
+        report's PX4 time), not this tick's. A report is 5-15 ms old when it is read; paired with
+        this tick's sample instead, its position reads as an error of v × that age (3-4.5 cm at
+        3 m/s) which the policy would answer. Before the module reports (``st`` None): this
+        tick's estimate ``s`` and sample."""
+        if st is None:
+            y = torch.as_tensor(s.y())[None]
+            veh = self.art.vehicle
+            return y, initial_estimate(y[:, L.Y_P], r[:, L.R_V], y[:, L.Y_R], y[:, L.Y_W], r[:, L.R_A], veh.mass,
+                                       veh.gravity), r, f
+        j = int(round((st.t_us - self._t0_us) / self.stream.dt_us))
+        j = min(max(j, 0), len(self._plan_ref) - 1)
+        return (torch.as_tensor(st.y)[None], torch.as_tensor(st.xh)[None], torch.as_tensor(self._plan_ref[j])[None],
+                torch.as_tensor(self._plan_task[j])[None])
 
     def stream_stats(self) -> dict:
         """The streams as the module saw them while it flew (from its ``mt_state`` reports): the

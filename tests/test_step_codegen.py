@@ -361,3 +361,28 @@ def test_initial_estimate_is_the_online_controllers(vehicle):
         fn(_ptr(y), _ptr(r), _ptr(xh))
         want = online.initial_estimate(y, r[:, L.R_V], r[:, L.R_A])
         np.testing.assert_allclose(xh.numpy(), want.numpy(), rtol=0, atol=TOL)
+
+
+_ARM_CXX = next((c for c in ("arm-none-eabi-g++", "arm-linux-gnueabihf-g++") if shutil.which(c)), None)
+
+
+@pytest.mark.skipif(_ARM_CXX is None, reason="no ARM cross compiler (apt-get install g++-arm-linux-gnueabihf)")
+def test_float32_step_builds_for_a_flight_controller(tmp_path):
+    """The float32 pair (``write_step_sources(dtype=float32)``, what a single-precision FPU wants)
+    builds for a Cortex-M7 (PX4's FMUv5+ class) with flight-controller warnings as errors, holds
+    no static data, and calls nothing but libm's float functions (no double emulation, no heap)."""
+    obs, ctl = ExtendedStateObserver(SIH_QUADX, 0.005, saturation=True), GeometricController(SIH_QUADX)
+    _, cpp = sc.write_step_sources(tmp_path / "gen", obs, ctl, dtype=torch.float32)
+    obj = tmp_path / "step_m7.o"
+    res = subprocess.run([_ARM_CXX, "-std=c++17", "-O2", "-ffp-contract=off", "-mcpu=cortex-m7", "-mthumb",
+                          "-mfpu=fpv5-sp-d16", "-mfloat-abi=hard", "-fno-exceptions", "-fno-rtti", "-Wall", "-Wextra",
+                          "-Wshadow", "-Wdouble-promotion", "-Wconversion", "-Werror", "-c", cpp, "-o", str(obj)],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    nm = _ARM_CXX.replace("g++", "nm")
+    undefined = set(subprocess.run([nm, "-u", str(obj)], capture_output=True, text=True, check=True).stdout.split())
+    undefined.discard("U")
+    assert undefined <= {"sqrtf", "sinf", "cosf", "sincosf", "powf", "expf", "logf", "atan2f", "tanhf"}, undefined
+    size = subprocess.run([_ARM_CXX.replace("g++", "size"), str(obj)], capture_output=True, text=True, check=True)
+    text, data, bss = (int(v) for v in size.stdout.splitlines()[1].split()[:3])
+    assert data == 0 and bss == 0 and text < 64_000, size.stdout
