@@ -117,7 +117,8 @@ class OffboardConfig:
                                       # noise (0.5/1.7/1.4 m/s^2 per axis) put the estimate 2/4/3 cm from the
                                       # truth in flight while the fused state was within 6-9 mm of the mocap
     ekf2_tau_vel: float = 0.1         # EKF2_TAU_VEL (s), the same filter's velocity time constant; 0: PX4's (0.25)
-    onboard_lead_s: float = 0.1       # mode onboard: s of reference sent ahead of PX4's clock (module holds 0.32 s)
+    onboard_lead_s: float = 0.1       # mode onboard: s of reference sent ahead of PX4's clock (<= 0.26 s at 5 ms:
+                                      # the module holds 64 samples); a tick later than half of it aborts
     onboard_state_rate_hz: float = 100.0  # mode onboard: mt_state (DEBUG_FLOAT_ARRAY) rate asked for
     onboard_gains_timeout_s: float = 0.25  # mode onboard, a policy: the module falls back when its gains are older
     onboard_ready_timeout: float = 3.0     # mode onboard: s to wait for the module to report READY

@@ -47,7 +47,7 @@ from . import onboard_protocol as proto
 from .convert import yaw_from_R
 from .onboard_build import REF_TIMEOUT_S, sources
 from .link import LinkError, SetpointStreamer
-from .offboard import Aborted, Diverged, OffboardLoop, OffboardSession, check_link, make_abort
+from .offboard import Aborted, CannotKeepUp, Diverged, OffboardLoop, OffboardSession, check_link, make_abort
 
 log = logging.getLogger(__name__)
 
@@ -65,9 +65,15 @@ class OnboardFellBack(Aborted):
 
 
 class ModuleRefused(Aborted):
-    """The module never engaged (wrong digest: PX4 was built for another loop; or no READY)."""
+    """The module refused the stream: another digest (PX4 was built for another loop)."""
 
     status = "aborted:onboard_refused"
+
+
+class ModuleNotReady(Aborted):
+    """The module did not get to READY / ENGAGED in time (no estimate, no module, a stalled link)."""
+
+    status = "aborted:onboard_not_ready"
 
 
 class ModuleWatch:
@@ -104,7 +110,8 @@ class ModuleWatch:
             self.link.wait_for(lambda: self.state is not None and self.state.state in states, timeout, what)
         except LinkError:
             st = self.latest()
-            raise make_abort(ModuleRefused, f"the onboard module did not report {'/'.join(states)} in {timeout:g} s "
+            cls = ModuleRefused if st is not None and st.state == "REFUSED" else ModuleNotReady
+            raise make_abort(cls, f"the onboard module did not report {'/'.join(states)} in {timeout:g} s "
                                             f"(last: {st.state if st else 'no mt_state at all'}"
                                             f"{'; digest ' + str(st.digest) if st else ''})", None) from None
         return self.latest()
@@ -173,6 +180,7 @@ class OnboardSession(OffboardSession):
                 loop.stream.ref(t + j * loop.stream.dt_us, np.stack([hold, hold]))
             loop.send_gains(g0, t)
 
+        loop.stream.stop()  # a fresh start: an earlier flight's fall-back or estimate is not this one's
         streamer = SetpointStreamer(self.link, send_hold, 20.0).start()
         try:
             loop.watch.wait(("READY",), self.cfg.onboard_ready_timeout, "onboard module READY")
@@ -201,6 +209,12 @@ class OnboardLoop(OffboardLoop):
             log.warning("px4: this artefact was trained with PX4's rate loop in its model (inner_loop=px4, for "
                         "backend.mode=rates); onboard its torque goes straight to the allocator, a loop it was not "
                         "trained on (experiment=px4_onboard_fixed / px4_onboard train for this one)")
+        # late ticks are not the companion mode's abort here: the loop runs in PX4 on its clock
+        # and this side only has to stay ahead, so a tick late by less than half the lead costs
+        # nothing (_tick aborts beyond that: the stream, and the log's tick-to-sample pairing,
+        # would no longer hold)
+        self.pacer.on_late = lambda n_late, n_window: None
+        self.max_late_s = 0.5 * cfg.onboard_lead_s
         self.stream = Stream(link, self.dt, self.digest, cfg.onboard_lead_s)
         self.watch = ModuleWatch(link)
         self.timeout_ms = cfg.onboard_gains_timeout_s * 1e3
@@ -278,6 +292,11 @@ class OnboardLoop(OffboardLoop):
                              f"(reference {st.ref_ahead_ms:.0f} ms ahead, gains {st.gains_age_ms:.0f} ms old)", None)
         if st is not None and (not self._seen or self._seen[-1][0] != st.t_us) and st.state == "ENGAGED":
             self._seen.append((st.t_us, st.gains_seq, st.gains_latency_ms, st.ref_ahead_ms))
+        late = self.pacer.late_s[-1] * link.clock.time_scale if self.pacer.late_s else 0.0
+        if late > self.max_late_s:
+            raise make_abort(CannotKeepUp, f"the companion fell {late * 1e3:.0f} ms behind PX4's clock (more than "
+                                           f"half the {self.cfg.onboard_lead_s * 1e3:.0f} ms it streams ahead)",
+                             cfg.on_divergence)
         est = check_link(link, cfg, now)
         self.stale += est.t_rx == self._last_est_t
         self._last_est_t = est.t_rx

@@ -111,10 +111,14 @@ def test_the_onboard_module_flies_a_circle_inside_px4_sitl(tmp_path):
     from px4_bridge.backend import PX4Backend
     from px4_bridge.onboard_build import sources
 
+    from metatune_torch.closed_loop import ClosedLoop, loop_settings
+
     sitl = SitlProcess(PX4_DIR, instance=INSTANCE)
     if not sitl.onboard_built:
         pytest.skip("this PX4 build has no metatune_onboard module (python -m px4_bridge.sitl build --onboard ...)")
-    art = Artefact(mode="adj_fixed", vehicle=SIH_QUADX, dt=DT, gains=torch.tensor(DEFAULT_GAINS, dtype=torch.float64))
+    # the loop train.py's presets fly (limits, motor lag, ESO saturation): the module of a build for them
+    art = Artefact(mode="adj_fixed", vehicle=SIH_QUADX, dt=DT, gains=torch.tensor(DEFAULT_GAINS, dtype=torch.float64),
+                   loop=loop_settings(ClosedLoop.default(SIH_QUADX, DT)))
     tasks = cell_tasks([(2.0, 0, "circle_2d")], [0], int(round(5.0 / DT)), DT)
     sitl.start(timeout=90.0)
     be = PX4Backend(sitl.url, vehicle=SIH_QUADX, originals_file=str(tmp_path / "originals.json"), mode="onboard",

@@ -59,7 +59,8 @@ backend:
                                   # published estimate follows the fused one: at 0.25 s SIH's accelerometer noise
                                   # kept it 2-4 cm from the truth in flight; px4_bridge/mocap.py)
   ekf2_tau_vel: 0.1               # EKF2_TAU_VEL (s), 0: PX4's 0.25
-  onboard_lead_s: 0.1             # mode onboard: s of reference sent ahead of PX4's clock
+  onboard_lead_s: 0.1             # mode onboard: s of reference sent ahead of PX4's clock (a tick later
+                                  # than half of it aborts the flight: the stream would run short)
   onboard_state_rate_hz: 100.0    # mode onboard: the module's mt_state (DEBUG_FLOAT_ARRAY) rate asked for
   onboard_gains_timeout_s: 0.25   # mode onboard, a policy: the module falls back when its gains are older
   onboard_ready_timeout: 3.0      # mode onboard: s to wait for the module to report READY
