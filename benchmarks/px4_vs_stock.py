@@ -57,7 +57,7 @@ from metatune_torch.vehicles import SIH_QUADX  # noqa: E402
 from px4_bridge.backend import PX4Backend  # noqa: E402
 from px4_bridge.flightlog import save_flight  # noqa: E402
 from px4_bridge.link import DEFAULT_URL  # noqa: E402
-from px4_bridge.offboard import parse_setting  # noqa: E402
+from px4_bridge.offboard import MODES, parse_setting  # noqa: E402
 from px4_bridge.stock import StockPX4  # noqa: E402
 
 log = logging.getLogger("px4_vs_stock")
@@ -285,7 +285,7 @@ def main(argv=None) -> int:
     ap.add_argument("--connect-timeout", type=float, default=15.0)
     ap.add_argument("--start-timeout", type=float, default=90.0, help="s for the SITL to be ready (with --px4)")
     ap.add_argument("--originals-file", default=None, help="where the MC_* originals are kept during our flights")
-    ap.add_argument("--mode", default=None, choices=("rates", "attitude", "onboard"),
+    ap.add_argument("--mode", default=None, choices=MODES,
                     help="the tuned loop: the companion's setpoints (rates: default, attitude) or inside PX4 (onboard: "
                          "the metatune_onboard module of a 'sitl build --onboard' build)")
     ap.add_argument("--offboard", action="append", default=[], metavar="KEY=VALUE",

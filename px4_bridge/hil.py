@@ -48,6 +48,7 @@ from typing import Dict, List, Optional
 import torch
 
 from .link import VehicleStuck
+from .offboard import MODES, OffboardConfig, parse_setting
 
 log = logging.getLogger("px4_bridge.hil")
 
@@ -398,7 +399,7 @@ def main(argv=None) -> int:
     ap.add_argument("--start-timeout", type=float, default=90.0)
     ap.add_argument("--jobs", type=int, default=2, help="make -j for a build")
     ap.add_argument("--logs", default=None, metavar="DIR", help="save each flight's per-tick log (.npz) here")
-    ap.add_argument("--mode", default=None, choices=("rates", "attitude", "onboard"),
+    ap.add_argument("--mode", default=None, choices=MODES,
                     help="how the tuned loop flies (default rates): the companion's setpoints (rates, attitude), or "
                          "inside PX4 (onboard: the metatune_onboard module, a build with sitl build --onboard); "
                          "the same as --offboard mode=...")
@@ -416,7 +417,6 @@ def main(argv=None) -> int:
     if any(not (0 < v <= 10) for v in a.speeds):
         ap.error(f"--speeds must lie in (0, 10] m/s, got {a.speeds}")
     try:
-        from .offboard import OffboardConfig, parse_setting
         a.offboard = dict(parse_setting(x) for x in a.offboard)
         if a.mode is not None:
             if a.offboard.get("mode", a.mode) != a.mode:

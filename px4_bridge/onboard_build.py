@@ -86,6 +86,25 @@ def sources(art, dtype=torch.float64) -> OnboardSources:
     return OnboardSources(header, source, config, dig)
 
 
+_DIGESTS = {}   # this process's digests, by the loop's configuration (generating the step takes seconds)
+
+
+def digest_of(art, dtype=torch.float64) -> int:
+    """``sources(art, dtype).digest``, generated once per process and loop configuration (the
+    modules' public attributes, ``step_codegen._config_key``; the gains do not enter), so a
+    bridge flying take-off after take-off does not trace the step again for each."""
+    from metatune_torch.step_codegen import _config_key
+
+    observer, controller, _ = flight_modules(art.vehicle, art.dt, art.eso, getattr(art, "loop", {}))
+    key = _config_key(observer, controller)
+    if key is None:
+        return sources(art, dtype).digest
+    key = (key, dtype)
+    if key not in _DIGESTS:
+        _DIGESTS[key] = sources(art, dtype).digest
+    return _DIGESTS[key]
+
+
 def _write(path: Path, text: str) -> bool:
     if path.exists() and path.read_text() == text:
         return False

@@ -45,7 +45,7 @@ from metatune_torch.reference import initial_estimate
 from . import leadin, setpoints
 from . import onboard_protocol as proto
 from .convert import yaw_from_R
-from .onboard_build import REF_TIMEOUT_S, sources
+from .onboard_build import REF_TIMEOUT_S, digest_of
 from .link import LinkError, SetpointStreamer
 from .offboard import Aborted, CannotKeepUp, Diverged, OffboardLoop, OffboardSession, check_link, make_abort
 
@@ -204,7 +204,7 @@ class OnboardLoop(OffboardLoop):
 
     def __init__(self, link, artefact, cfg, params, airframe=None):
         super().__init__(link, artefact, cfg, params, airframe)
-        self.digest = sources(artefact).digest   # what PX4's module must have been built with
+        self.digest = digest_of(artefact)   # what PX4's module must have been built with
         if (getattr(artefact, "loop", None) or {}).get("px4_rate_loop"):
             log.warning("px4: this artefact was trained with PX4's rate loop in its model (inner_loop=px4, for "
                         "backend.mode=rates); onboard its torque goes straight to the allocator, a loop it was not "

@@ -135,3 +135,14 @@ def test_cli_writes_the_module_tree_once(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "px4_bridge.onboard_build", str(tmp_path / "missing.pt"), "--out",
                           str(out)], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert bad.returncode == 2 and "missing.pt" in bad.stderr and "Traceback" not in bad.stderr
+
+
+@pytest.mark.skipif(not compiler_available(), reason="no C++ compiler")
+def test_digest_of_is_the_sources_digest_generated_once(monkeypatch):
+    a = _art()
+    want = onboard_build.sources(a).digest
+    assert onboard_build.digest_of(a) == want
+    calls = []
+    real = onboard_build.sources
+    monkeypatch.setattr(onboard_build, "sources", lambda *args, **kw: calls.append(1) or real(*args, **kw))
+    assert onboard_build.digest_of(_art(gains=np.asarray(DEFAULT_GAINS) * 1.1)) == want and not calls

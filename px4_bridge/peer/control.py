@@ -119,8 +119,12 @@ class RateControl:
 
     def reset(self):
         self.integral = np.zeros(3)
-        self._W_prev, self._dW = None, np.zeros(3)
+        self.restart_derivative()
         self.yaw_lpf = 0.0  # the yaw torque filter's state (PX4's AlphaFilter; 0 at arming here)
+
+    def restart_derivative(self):
+        """Forget the gyro derivative's history (the integrator and the yaw filter hold)."""
+        self._W_prev, self._dW = None, np.zeros(3)
 
     def yaw_filter(self, tau_z: float, dt: float) -> float:
         """PX4's ``_output_lpf_yaw.update(τ_z, dt)`` with cutoff ``MC_YAW_TQ_CUTOFF`` (Hz)."""

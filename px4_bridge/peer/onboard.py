@@ -48,7 +48,7 @@ from metatune_torch.step_codegen import CONTROL, OBSERVE, FlownStep
 from .. import onboard_protocol as proto
 from .. import px4
 from ..convert import R_to_quat
-from ..onboard_build import ESTIMATE_TIMEOUT_S, REF_TIMEOUT_S, sources
+from ..onboard_build import ESTIMATE_TIMEOUT_S, REF_TIMEOUT_S, digest_of
 from ..params import torque_scale
 
 log = logging.getLogger(__name__)
@@ -150,7 +150,7 @@ def _ptr(a: np.ndarray, offset: int = 0) -> int:
 class OnboardModule:
     """MetatuneOnboard for the artefact ``art`` (module docstring). ``land_on_fallback``: the
     module's ``-l`` option (AUTO.LAND, not AUTO.LOITER, on a stale stream); ``digest``: the
-    build's digest (None: ``onboard_build.sources(art).digest``, which traces the step, seconds);
+    build's digest (None: ``onboard_build.digest_of(art)``, which traces the step once, seconds);
     ``step``: a built :class:`FlownStep` of the artefact's modules (None: ``FlownStep.of``)."""
 
     def __init__(self, art, *, land_on_fallback: bool = False, digest: Optional[int] = None,
@@ -164,7 +164,7 @@ class OnboardModule:
             step = FlownStep.of(observer, controller, torch.float64)
         self._c = _Step(step.lib)
         if digest is None:
-            digest = sources(art).digest  # what a SITL (float64) build of this loop carries
+            digest = digest_of(art)  # what a SITL (float64) build of this loop carries
         self.digest = int(digest)
         # metatune_onboard_config.h
         self.thrust_norm = 4.0 * art.vehicle.max_rotor_thrust

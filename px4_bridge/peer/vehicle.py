@@ -604,7 +604,7 @@ class Px4Peer:
             # PX4's gyro derivative runs on regardless; ours restarts rather than differentiate
             # across the module's flight (the integrator and yaw filter hold, as PX4's do)
             self._module_flew = False
-            self.rate_ctl._W_prev, self.rate_ctl._dW = None, np.zeros(3)
+            self.rate_ctl.restart_derivative()
         x = self.plant.state
         R, W = x[6:15].reshape(3, 3), x[15:18] + self.rng.normal(0.0, self.gyro_noise, 3)
         est = self.est
