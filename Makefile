@@ -29,8 +29,12 @@ $(VENV)/.installed: setup.py
 
 install: $(VENV)/.installed
 
+# two pytest workers (pytest-xdist): the suite's cost is mostly single-threaded (CLI subprocesses,
+# UDP flights against the peer, kernel builds), so on two cores it takes ~19 min instead of ~22,
+# and on a busy machine it keeps its share of the cores. PYTEST_WORKERS=0 runs it in one process.
+PYTEST_WORKERS ?= 2
 test: install
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n $(PYTEST_WORKERS) tests
 
 # the main job on the embedded default, the paper's protocol in small: an adj_fixed baseline
 # and a MetaTune policy trained on the same task distribution (the training model with

@@ -26,6 +26,6 @@ setup(
         "matplotlib>=3.7",
         "tqdm>=4.60",
     ],
-    extras_require={"dev": ["pytest>=7"], "torch": ["torch>=2.3"], "bench": ["jax==0.10.2", "jaxlib==0.10.2"],
+    extras_require={"dev": ["pytest>=7", "pytest-xdist>=3"], "torch": ["torch>=2.3"], "bench": ["jax==0.10.2", "jaxlib==0.10.2"],
                     "ulog": ["pyulog>=1.0"]},
 )
